@@ -1,1 +1,11 @@
-"""policies"""
+"""Policies: one module per method, all sharing :mod:`equibot.policies.base`."""
+
+from .base import POLICY_TYPES, CheckpointError, DiffusionPolicyBase, load_policy
+from .config import DiffusionPolicyConfig, EquiBotConfig, PolicyConfig
+from .dp import DiffusionPolicy
+from .equibot import EquiBotPolicy
+
+__all__ = [
+    "POLICY_TYPES", "CheckpointError", "DiffusionPolicyBase", "load_policy", "PolicyConfig",
+    "EquiBotConfig", "EquiBotPolicy", "DiffusionPolicyConfig", "DiffusionPolicy",
+]

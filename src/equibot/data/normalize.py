@@ -1,0 +1,177 @@
+"""Normalisation statistics, computed over the whole training set and stored in checkpoints.
+
+A :class:`Normalizer` is a per-dimension affine map ``x_n = (x - offset) / scale``. Both policies use
+it, with statistics chosen so that they respect the geometry of the layouts:
+
+* Diffusion Policy (:func:`fit_minmax`): every dimension is mapped to [-1, 1] from its min and max.
+* EquiBot (:func:`fit_equibot`): points and vectors are left to the encoder's canonicalisation
+  (centroid and mean radius of the cloud) plus one joint isotropic scale ``target_norm`` =
+  (mean point-cloud radius) / (action scale), as the paper's supplementary describes; direction
+  fields get one isotropic scale per field (their largest norm; 1 for unit vectors); scalars are
+  mapped to [-1, 1] per dimension. Nothing here may mix x, y and z, or equivariance would break.
+
+A dimension that is constant in the data (gravity, a gripper that never moves) gets scale 1 and
+offset equal to its value, so that a different test-time value moves the input by a bounded amount
+instead of blowing it up by 1e12 (the reference divides by max - min + 1e-12).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from ..geometry import Layout
+
+# Below this range (relative to the magnitude) a dimension is treated as constant.
+CONSTANT_RTOL = 1e-6
+
+
+@dataclass
+class Normalizer:
+    """Per-dimension affine normalisation; ``offset`` and ``scale`` are float64 arrays [D]."""
+
+    offset: np.ndarray
+    scale: np.ndarray
+
+    def __post_init__(self) -> None:
+        self.offset = np.asarray(self.offset, dtype=np.float64).reshape(-1)
+        self.scale = np.asarray(self.scale, dtype=np.float64).reshape(-1)
+        if self.offset.shape != self.scale.shape:
+            raise ValueError(f"normaliser offset has {self.offset.size} dims but scale has {self.scale.size}")
+        if not (np.all(np.isfinite(self.scale)) and np.all(self.scale > 0) and np.all(np.isfinite(self.offset))):
+            raise ValueError("normaliser scales must be positive and finite, offsets finite")
+
+    @classmethod
+    def identity(cls, dim: int) -> "Normalizer":
+        return cls(np.zeros(dim), np.ones(dim))
+
+    @property
+    def dim(self) -> int:
+        return self.offset.size
+
+    def _params(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return (
+            torch.as_tensor(self.offset, dtype=x.dtype, device=x.device),
+            torch.as_tensor(self.scale, dtype=x.dtype, device=x.device),
+        )
+
+    def normalize(self, x: torch.Tensor) -> torch.Tensor:
+        offset, scale = self._params(x)
+        return (x - offset) / scale
+
+    def unnormalize(self, x: torch.Tensor) -> torch.Tensor:
+        offset, scale = self._params(x)
+        return x * scale + offset
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"offset": self.offset.tolist(), "scale": self.scale.tolist()}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "Normalizer":
+        return cls(data["offset"], data["scale"])
+
+
+def _flat(x: np.ndarray, dim: int) -> np.ndarray:
+    x = np.asarray(x, dtype=np.float64).reshape(-1, dim)
+    if x.shape[0] == 0:
+        raise ValueError("cannot compute normalisation statistics from an empty training set")
+    if not np.all(np.isfinite(x)):
+        raise ValueError("training data contains NaN or inf; clean the dataset before computing statistics")
+    return x
+
+
+def _minmax_params(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Offset/scale mapping [lo, hi] to [-1, 1]; constant dims get scale 1 and offset = value."""
+    offset = (hi + lo) / 2
+    half = (hi - lo) / 2
+    const = half <= CONSTANT_RTOL * np.maximum(1.0, np.abs(offset))
+    return offset, np.where(const, 1.0, half)
+
+
+def fit_minmax(x: np.ndarray, dim: int) -> Normalizer:
+    """Per-dimension min-max normaliser to [-1, 1] over all rows of ``x`` [..., dim]."""
+    x = _flat(x, dim)
+    return Normalizer(*_minmax_params(x.min(0), x.max(0)))
+
+
+def fit_equibot(
+    pc: np.ndarray, state: np.ndarray, action: np.ndarray, state_layout: Layout, action_layout: Layout, action_scale_stat: str = "max"
+) -> dict[str, Any]:
+    """EquiBot statistics over the whole training set.
+
+    Args:
+        pc: [T, N, 3] clouds of every training frame (world frame).
+        state: [T, S] states laid out by ``state_layout``; action: [T, A] by ``action_layout``.
+        action_scale_stat: ``"max"`` (default) uses the largest action-vector norm, so canonical actions
+            lie in the unit ball that clipping assumes; ``"mean"`` uses the mean norm (the paper's wording).
+
+    Returns a dict with ``target_norm`` (float) and ``state`` / ``action`` :class:`Normalizer`.
+    """
+    pc = np.asarray(pc, dtype=np.float64)
+    if pc.ndim != 3 or pc.shape[-1] != 3 or pc.shape[1] == 0:
+        raise ValueError(f"pc must be [T, N, 3] with N > 0, got shape {pc.shape}")
+    if not np.all(np.isfinite(pc)):
+        raise ValueError("training point clouds contain NaN or inf; clean the dataset first")
+    state = _flat(state, state_layout.size)
+    action = _flat(action, action_layout.size)
+    centroid = pc.mean(axis=1)  # [T, 3]
+    s_pc = float(np.linalg.norm(pc - centroid[:, None], axis=-1).mean())
+
+    norms = []
+    for kind in ("point", "vector"):
+        idx = action_layout.vector_index(kind)
+        if len(idx):
+            vecs = action[:, idx]  # [T, n, 3]
+            if kind == "point":
+                if len(action) != len(centroid):
+                    raise ValueError("point actions need one cloud per action row to measure their scale")
+                vecs = vecs - centroid[:, None]
+            norms.append(np.linalg.norm(vecs, axis=-1).reshape(-1))
+    if norms:
+        allnorms = np.concatenate(norms)
+        s_ac = float(allnorms.max() if action_scale_stat == "max" else allnorms.mean())
+    else:
+        s_ac = 0.0
+    if s_pc <= 0:
+        raise ValueError("every training point cloud is a single repeated point (mean radius 0); EquiBot needs spread-out clouds")
+    # No scaled actions (or all zero): keep the canonical cloud at unit radius.
+    target_norm = s_pc / s_ac if s_ac > 0 else 1.0
+
+    return {
+        "target_norm": target_norm,
+        "state": _fit_layout_normalizer(state, state_layout),
+        "action": _fit_layout_normalizer(action, action_layout),
+    }
+
+
+def _fit_layout_normalizer(x: np.ndarray, layout: Layout) -> Normalizer:
+    """Identity on points/vectors, isotropic per direction field, min-max on scalars."""
+    offset, scale = np.zeros(layout.size), np.ones(layout.size)
+    for f in layout.fields:
+        sl = layout.slices[f.name]
+        if f.kind == "direction":
+            m = float(np.linalg.norm(x[:, sl].reshape(len(x), -1, 3), axis=-1).max())
+            scale[sl] = m if m > CONSTANT_RTOL else 1.0
+        elif f.kind == "scalar":
+            offset[sl], scale[sl] = _minmax_params(x[:, sl].min(0), x[:, sl].max(0))
+    return Normalizer(offset, scale)
+
+
+def check_equivariant_normalizer(norm: Normalizer, layout: Layout, what: str) -> None:
+    """Raise if a normaliser would break equivariance of a layout (offsets on geometric dims, or
+    different scales for the x, y and z of one vector)."""
+    for kind in ("point", "vector", "direction"):
+        for row in layout.vector_index(kind):
+            if np.any(norm.offset[row] != 0) or np.ptp(norm.scale[row]) > 0:
+                raise ValueError(
+                    f"{what} normaliser is not isotropic on the {kind} dims {row.tolist()}: EquiBot needs offset 0 "
+                    "and one scale per 3-vector"
+                )
+            if kind in ("point", "vector") and np.any(norm.scale[row] != 1):
+                raise ValueError(
+                    f"{what} normaliser scales the {kind} dims {row.tolist()}; points and vectors are scaled by the "
+                    "encoder's canonicalisation (target_norm), so their normaliser scale must be 1"
+                )

@@ -1,0 +1,221 @@
+"""Vector-neuron (VN) layers: SO(3)-equivariant building blocks.
+
+Tensor layout (used by every layer in this file):
+
+* vector features ``v``: ``[B, C, 3, *rest]`` — channel axis 1, xyz axis 2, then time and/or points;
+* scalar features ``s``: ``[B, C, *rest]`` with the same ``rest``, invariant under rotation.
+
+Weights act on the channel axis only, identically for x, y and z, and vector paths carry no bias:
+for any rotation R, ``layer(R v) = R layer(v)``. Scalars reach the vector path only as invariant
+per-channel gains (unit-normalised over channels), and vectors reach the scalar path only through
+invariant, channel-normalised projections onto learned directions. The maths follows the EquiBot
+reference code (linear layers with scalar->vector gating and learned-direction vector->scalar readout,
+the learned-direction VN nonlinearity); parameter names follow it too, so reference checkpoints map 1:1.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+# F.normalize's default eps: a vector shorter than this is treated as zero (direction 0).
+NORM_EPS = 1e-12
+
+
+def _channel_matmul(weight: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """``weight`` [O, I] applied to the channel axis of ``v`` [B, I, *rest] -> [B, O, *rest]."""
+    b, c = v.shape[:2]
+    out = torch.matmul(weight, v.reshape(b, c, -1))
+    return out.reshape(b, weight.shape[0], *v.shape[2:])
+
+
+def _linear_on_channels(layer: nn.Linear, s: torch.Tensor) -> torch.Tensor:
+    """An ``nn.Linear`` applied to the channel axis (dim 1) of ``s`` [B, C, *rest]."""
+    if s.dim() == 2:
+        return layer(s)
+    return layer(s.movedim(1, -1)).movedim(-1, 1)
+
+
+def _expand_gain(gain: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Scalar gain [B, C, *rest'] -> broadcastable against v [B, C, 3, *rest]."""
+    gain = gain.unsqueeze(2)
+    while gain.dim() < v.dim():
+        gain = gain.unsqueeze(-1)
+    return gain
+
+
+class VecLinear(nn.Module):
+    """Hybrid vector/scalar linear layer (bias-free on the vector path).
+
+    ``forward(v, s=None) -> (v_out or None, s_out or None)``
+
+    * vector path: ``V_out = W V`` with ``W`` [v_out, v_in] shared by x, y, z;
+    * scalar -> vector gating (``s_in > 0``): ``V_out *= normalize_C(Linear(s))``, an invariant
+      per-channel gain whose vector over channels has unit norm;
+    * vector -> scalar readout (``s_out > 0``): project each input channel onto a learned direction
+      ``d = W_d V`` (unit-normalised per channel), normalise the projections across channels (so the
+      readout is rotation- *and* scale-invariant), then ``nn.Linear(v_in, s_out)``; plus
+      ``Linear(s)`` when ``s_in > 0``.
+
+    Shapes: ``v`` [B, v_in, 3, *rest], ``s`` [B, s_in, *rest'] where rest' is rest or empty.
+    """
+
+    def __init__(self, v_in: int, v_out: int, s_in: int = 0, s_out: int = 0):
+        super().__init__()
+        self.v_in, self.v_out, self.s_in, self.s_out = v_in, v_out, s_in, s_out
+        if v_out > 0:
+            self.weight = nn.Parameter(torch.empty(v_out, v_in))
+            # Same initialisation as nn.Linear (kaiming_uniform with a = sqrt(5)).
+            nn.init.kaiming_uniform_(self.weight, a=5**0.5)
+            if s_in > 0:
+                self.sv_linear = nn.Linear(s_in, v_out)
+        if s_out > 0:
+            self.vs_dir_linear = VecLinear(v_in, v_in)
+            self.vs_linear = nn.Linear(v_in, s_out)
+            if s_in > 0:
+                self.ss_linear = nn.Linear(s_in, s_out)
+
+    def forward(
+        self, v: torch.Tensor, s: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        v_out = s_out = None
+        if self.v_out > 0:
+            v_out = _channel_matmul(self.weight, v)
+            if self.s_in > 0:
+                if s is None:
+                    raise ValueError("this VecLinear gates vectors with scalars (s_in > 0) but got s=None")
+                gain = F.normalize(_linear_on_channels(self.sv_linear, s), dim=1, eps=NORM_EPS)
+                v_out = v_out * _expand_gain(gain, v_out)
+        if self.s_out > 0:
+            s_out = self.readout(v)
+            if self.s_in > 0:
+                s_out = s_out + _linear_on_channels(self.ss_linear, s)
+        return v_out, s_out
+
+    def readout(self, v: torch.Tensor) -> torch.Tensor:
+        """Invariant scalars [B, s_out, *rest] from vectors [B, v_in, 3, *rest]."""
+        d = F.normalize(self.vs_dir_linear(v)[0], dim=2, eps=NORM_EPS)
+        proj = (v * d).sum(dim=2)  # [B, v_in, *rest]
+        proj = F.normalize(proj, dim=1, eps=NORM_EPS)
+        return _linear_on_channels(self.vs_linear, proj)
+
+    def extra_repr(self) -> str:
+        return f"v_in={self.v_in}, v_out={self.v_out}, s_in={self.s_in}, s_out={self.s_out}"
+
+
+def vn_activation(q: torch.Tensor, k: torch.Tensor, act: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:
+    """The learned-direction VN nonlinearity: ``q + (act(p) - p) k_hat`` with ``p = <q, k_hat>``.
+
+    ``q``, ``k``: [B, C, 3, *rest]. With ReLU this keeps q where p >= 0 and otherwise removes the
+    component of q along k_hat (the VN-ReLU). Where k ~ 0, k_hat = 0 and the layer is the identity.
+    """
+    k_hat = F.normalize(k, dim=2, eps=NORM_EPS)
+    p = (q * k_hat).sum(dim=2, keepdim=True)
+    return q + (act(p) - p) * k_hat
+
+
+class VecActivation(nn.Module):
+    """VN nonlinearity with a learned direction per channel: ``k = W_dir q``.
+
+    Equivariant to rotations; equivariant to scale only for positively homogeneous ``act``
+    (ReLU yes, Mish no). Shapes: [B, C, 3, *rest] -> same.
+    """
+
+    def __init__(self, channels: int, act: Callable[[torch.Tensor], torch.Tensor]):
+        super().__init__()
+        self.lin_dir = VecLinear(channels, channels)
+        self.act = act
+
+    def forward(self, q: torch.Tensor) -> torch.Tensor:
+        return vn_activation(q, self.lin_dir(q)[0], self.act)
+
+
+class VecLinNormAct(nn.Module):
+    """``VecLinear`` followed by ``VecActivation`` (and ``act`` on the scalar output, if any).
+
+    ``forward(v, s=None) -> (v_out, s_out or None)``. When the linear layer has no scalar gating
+    and widens the channels (v_in < v_out), the activation's direction ``W_dir (W v)`` is computed
+    as ``(W_dir W) v``, which is the same number at a fraction of the cost (this matters for the
+    encoder's first layer, applied to every edge of the kNN graph).
+    """
+
+    def __init__(self, v_in: int, v_out: int, act: Callable[[torch.Tensor], torch.Tensor], s_in: int = 0, s_out: int = 0):
+        super().__init__()
+        self.lin = VecLinear(v_in, v_out, s_in=s_in, s_out=s_out)
+        self.act = VecActivation(v_out, act)
+        self.act_fn = act
+
+    def forward(self, v: torch.Tensor, s: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        if self.lin.s_in == 0 and self.lin.v_in < self.lin.v_out:
+            q = _channel_matmul(self.lin.weight, v)
+            k = _channel_matmul(self.act.lin_dir.weight @ self.lin.weight, v)
+            s_out = self.lin.readout(v) if self.lin.s_out > 0 else None
+            out = vn_activation(q, k, self.act_fn)
+        else:
+            q, s_out = self.lin(v, s)
+            out = self.act(q)
+        if s_out is not None:
+            s_out = self.act_fn(s_out)
+        return out, s_out
+
+
+# --------------------------------------------------------------------------------------------
+# 1-D (temporal) layers on [B, C, 3, L]: the same bias-free convolution for x, y and z.
+# --------------------------------------------------------------------------------------------
+
+
+def _fold_xyz(x: torch.Tensor) -> torch.Tensor:
+    """[B, C, 3, L] -> [B*3, C, L] so that one conv kernel acts on each coordinate."""
+    b, c, _, length = x.shape
+    return x.transpose(1, 2).reshape(b * 3, c, length)
+
+
+def _unfold_xyz(y: torch.Tensor, batch: int) -> torch.Tensor:
+    """[B*3, C, L] -> [B, C, 3, L]."""
+    return y.reshape(batch, 3, y.shape[1], y.shape[2]).transpose(1, 2)
+
+
+class VecDownsample1d(nn.Module):
+    """Per-coordinate bias-free ``Conv1d`` on [B, C_in, 3, L] -> [B, C_out, 3, L'].
+
+    The defaults (kernel 3, stride 2, padding 1) halve L; kernel 1 / stride 1 gives a per-timestep
+    channel mixer, and (k, 1, k//2) a length-preserving convolution.
+    """
+
+    def __init__(self, in_channels: int, out_channels: int | None = None, kernel_size: int = 3, stride: int = 2, padding: int = 1):
+        super().__init__()
+        self.conv = nn.Conv1d(in_channels, out_channels or in_channels, kernel_size, stride, padding, bias=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return _unfold_xyz(self.conv(_fold_xyz(x)), x.shape[0])
+
+
+class VecUpsample1d(nn.Module):
+    """Per-coordinate bias-free ``ConvTranspose1d(C, C, 4, 2, 1)``: [B, C, 3, L] -> [B, C, 3, 2L]."""
+
+    def __init__(self, channels: int):
+        super().__init__()
+        self.conv = nn.ConvTranspose1d(channels, channels, 4, 2, 1, bias=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return _unfold_xyz(self.conv(_fold_xyz(x)), x.shape[0])
+
+
+class VecConv1dBlock(nn.Module):
+    """Length-preserving per-coordinate convolution followed by the VN-Mish nonlinearity.
+
+    No GroupNorm: a norm over channels and time would not commute with rotation of the vectors.
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 3):
+        super().__init__()
+        self.block = nn.Sequential(
+            VecDownsample1d(in_channels, out_channels, kernel_size, stride=1, padding=kernel_size // 2),
+            VecActivation(out_channels, F.mish),
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.block(x)

@@ -1,0 +1,328 @@
+"""What every diffusion policy shares: input checks, the loss, sampling, the receding-horizon
+queue, normalisation statistics and the self-describing checkpoint.
+
+Observation and batch conventions (world units, float tensors):
+
+* ``obs = {"pc": [B, Ho, N, 3], "state": [B, Ho, S]}`` — Ho frames, oldest first;
+* ``batch = obs | {"action": [B, Hp, A]}`` for training;
+* ``predict_action_chunk(obs) -> [B, Hp, A]``.
+
+A subclass provides the method-specific parts: ``_encode`` (observation -> conditioning context),
+``to_canonical`` / ``from_canonical`` (world actions <-> the frame the diffusion runs in) and
+``_predict_noise``. Checkpoints are a directory with ``config.json`` (policy type, config with
+layouts, normalisation statistics) and ``model.safetensors`` (weights): no pickle anywhere.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections import deque
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from ..diffusion import add_noise, make_scheduler, sample_chunk
+from .config import PolicyConfig
+
+CHECKPOINT_FORMAT = "equibot-policy"
+CHECKPOINT_VERSION = 1
+CONFIG_NAME = "config.json"
+WEIGHTS_NAME = "model.safetensors"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint directory is missing, truncated, corrupt, or does not match the policy."""
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write a file so that readers see either the old or the new content, never a partial one."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_save_safetensors(tensors: dict[str, torch.Tensor], path: Path, metadata: dict[str, str] | None = None) -> None:
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, tmp, metadata=metadata)
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def load_safetensors(path: Path, what: str = "weights") -> dict[str, torch.Tensor]:
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{what} file {path} does not exist; the checkpoint is incomplete (was saving interrupted?)")
+    try:
+        return load_file(str(path), device="cpu")
+    except (SafetensorError, OSError, ValueError) as e:
+        raise CheckpointError(f"{what} file {path} is truncated or corrupt ({e}); re-save or re-download it") from e
+
+
+class DiffusionPolicyBase(nn.Module):
+    """Base class of :class:`EquiBotPolicy` and :class:`DiffusionPolicy`."""
+
+    policy_type: ClassVar[str] = ""
+    config_class: ClassVar[type[PolicyConfig]] = PolicyConfig
+
+    def __init__(self, config: PolicyConfig):
+        super().__init__()
+        if not isinstance(config, self.config_class):
+            raise TypeError(f"{type(self).__name__} needs a {self.config_class.__name__}, got {type(config).__name__}")
+        config.validate()
+        self.config = config
+        self.noise_scheduler = make_scheduler(config.noise_scheduler, config.num_train_timesteps, config.beta_schedule)
+        self._obs_queue: deque = deque(maxlen=config.obs_horizon)
+        self._action_queue: deque = deque()
+
+    # ------------------------------------------------------------------ method-specific parts
+    def _encode(self, pc: torch.Tensor, state: torch.Tensor) -> dict[str, torch.Tensor]:
+        raise NotImplementedError
+
+    def to_canonical(self, action: torch.Tensor, ctx: dict[str, torch.Tensor]) -> torch.Tensor:
+        raise NotImplementedError
+
+    def from_canonical(self, x: torch.Tensor, ctx: dict[str, torch.Tensor]) -> torch.Tensor:
+        raise NotImplementedError
+
+    def _predict_noise(self, x_t: torch.Tensor, t: torch.Tensor, ctx: dict[str, torch.Tensor]) -> torch.Tensor:
+        raise NotImplementedError
+
+    def normalization_dict(self) -> dict[str, Any]:
+        raise NotImplementedError
+
+    def set_normalization(self, stats: dict[str, Any]) -> None:
+        raise NotImplementedError
+
+    def set_normalization_from_data(self, pc: np.ndarray, state: np.ndarray, action: np.ndarray) -> None:
+        """Fit normalisation statistics on the whole training set: pc [T, N, 3], state [T, S], action [T, A]."""
+        raise NotImplementedError
+
+    def _check_cloud(self, pc: torch.Tensor) -> None:
+        """Method-specific checks of a cloud [B, Ho, N, 3] (e.g. enough points for kNN)."""
+
+    # ------------------------------------------------------------------ input checks
+    def _check_inputs(self, data: dict[str, torch.Tensor], need_action: bool) -> None:
+        cfg = self.config
+        keys = ("pc", "state", "action") if need_action else ("pc", "state")
+        for key in keys:
+            if key not in data:
+                raise KeyError(f"{'batch' if need_action else 'observation'} is missing {key!r}; it needs keys {list(keys)}")
+            if not torch.is_tensor(data[key]):
+                raise TypeError(f"{key!r} must be a torch tensor, got {type(data[key]).__name__}")
+        pc, state = data["pc"], data["state"]
+        if pc.dim() != 4 or pc.shape[-1] != 3:
+            raise ValueError(f"pc must have shape [B, Ho, N, 3], got {tuple(pc.shape)}")
+        if pc.shape[1] != cfg.obs_horizon:
+            raise ValueError(f"pc has {pc.shape[1]} observation frames but the policy was configured with obs_horizon={cfg.obs_horizon}")
+        if pc.shape[2] == 0:
+            raise ValueError("point cloud is empty (N = 0): the camera saw no object points; check the segmentation or crop")
+        if state.dim() != 3 or state.shape[:2] != pc.shape[:2]:
+            raise ValueError(f"state must have shape [B, Ho, S] = [{pc.shape[0]}, {pc.shape[1]}, S], got {tuple(state.shape)}")
+        cfg.state_layout.check(state, "state")
+        if need_action:
+            action = data["action"]
+            if action.dim() != 3 or action.shape[0] != pc.shape[0] or action.shape[1] != cfg.pred_horizon:
+                raise ValueError(f"action must have shape [B, Hp={cfg.pred_horizon}, A], got {tuple(action.shape)}")
+            cfg.action_layout.check(action, "action")
+        for key in keys:
+            if not torch.isfinite(data[key]).all():
+                raise ValueError(f"{key!r} contains NaN or inf values; check the sensor data / dataset before calling the policy")
+        radius = (pc - pc.mean(dim=2, keepdim=True)).norm(dim=-1).amax(dim=-1)  # [B, Ho]
+        if bool((radius <= 0).any()):
+            raise ValueError(
+                "point cloud is degenerate: all points of a frame are identical, so its scale is 0; "
+                "the policy needs at least two distinct points per frame"
+            )
+        self._check_cloud(pc)
+
+    def _cast(self, data: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        p = next(self.parameters())
+        return {k: (v.to(device=p.device, dtype=p.dtype) if torch.is_tensor(v) and v.is_floating_point() else v) for k, v in data.items()}
+
+    # ------------------------------------------------------------------ training
+    def compute_loss(
+        self,
+        batch: dict[str, torch.Tensor],
+        noise: torch.Tensor | None = None,
+        timesteps: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """ε-prediction MSE on a batch (world units). ``noise`` [B, Hp, A] and ``timesteps`` [B]
+        may be given (the trainer draws them for the global batch so data-parallel runs match)."""
+        self._check_inputs(batch, need_action=True)
+        batch = self._cast(batch)
+        ctx = self._encode(batch["pc"], batch["state"])
+        x0 = self.to_canonical(batch["action"], ctx)
+        if noise is None:
+            noise = torch.randn(x0.shape, generator=generator, dtype=x0.dtype, device=x0.device)
+        if timesteps is None:
+            timesteps = torch.randint(0, self.config.num_train_timesteps, (x0.shape[0],), generator=generator, device=x0.device)
+        noise = noise.to(x0)
+        x_t = add_noise(self.noise_scheduler, x0, noise, timesteps)
+        eps = self._predict_noise(x_t, timesteps, ctx)
+        return torch.mean((eps - noise) ** 2)
+
+    # ------------------------------------------------------------------ inference
+    @torch.no_grad()
+    def predict_action_chunk(
+        self,
+        obs: dict[str, torch.Tensor],
+        initial_noise: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+        step_noise: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Sample an action chunk [B, Hp, A] in world units.
+
+        ``initial_noise`` [B, Hp, A] is x_T in the action layout's canonical frame; ``step_noise``
+        [K, B, Hp, A] fixes DDPM's per-step noise (K inference steps). Both default to draws from
+        ``generator``. The encoder runs once per chunk.
+        """
+        self._check_inputs(obs, need_action=False)
+        obs = self._cast(obs)
+        ctx = self._encode(obs["pc"], obs["state"])
+        b = obs["pc"].shape[0]
+        p = next(self.parameters())
+        shape = (b, self.config.pred_horizon, self.config.action_layout.size)
+        if initial_noise is None:
+            initial_noise = torch.randn(shape, generator=generator, dtype=p.dtype, device=p.device)
+        elif tuple(initial_noise.shape) != shape:
+            raise ValueError(f"initial_noise must have shape {list(shape)}, got {list(initial_noise.shape)}")
+        x0 = sample_chunk(
+            lambda x, t: self._predict_noise(x, t, ctx),
+            self.noise_scheduler,
+            self.config.num_inference_steps,
+            initial_noise.to(p),
+            self.config.action_layout,
+            self.config.clip_sample,
+            self.config.clip_sample_range,
+            step_noise=None if step_noise is None else step_noise.to(p),
+            generator=generator,
+        )
+        return self.from_canonical(x0, ctx)
+
+    def reset(self) -> None:
+        """Forget the observation history and the queued actions (call at the start of an episode)."""
+        self._obs_queue.clear()
+        self._action_queue.clear()
+
+    @torch.no_grad()
+    def select_action(self, obs: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
+        """Receding-horizon control: ``obs = {"pc": [B, N, 3], "state": [B, S]}`` (the latest frame)
+        -> the next action [B, A]. A new chunk is predicted when the queue of Ha actions runs out;
+        the history is padded with copies of the first frame at the start of an episode."""
+        self._obs_queue.append({k: obs[k] for k in ("pc", "state")})
+        while len(self._obs_queue) < self.config.obs_horizon:
+            self._obs_queue.appendleft(self._obs_queue[0])
+        if not self._action_queue:
+            window = {k: torch.stack([o[k] for o in self._obs_queue], dim=1) for k in ("pc", "state")}
+            chunk = self.predict_action_chunk(window, generator=generator)
+            self._action_queue.extend(chunk[:, : self.config.action_horizon].unbind(1))
+        return self._action_queue.popleft()
+
+    # ------------------------------------------------------------------ checkpoints
+    def save_pretrained(self, directory: str | os.PathLike) -> Path:
+        """Write ``config.json`` and ``model.safetensors`` into ``directory`` (each atomically)."""
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        atomic_save_safetensors(self.state_dict(), directory / WEIGHTS_NAME, metadata={"format": CHECKPOINT_FORMAT})
+        meta = {
+            "format": CHECKPOINT_FORMAT,
+            "format_version": CHECKPOINT_VERSION,
+            "policy_type": self.policy_type,
+            "config": self.config.to_dict(),
+            "normalization": self.normalization_dict(),
+        }
+        atomic_write_bytes(directory / CONFIG_NAME, json.dumps(meta, indent=2).encode())
+        return directory
+
+    @classmethod
+    def from_pretrained(cls, directory: str | os.PathLike, map_location: str | torch.device = "cpu") -> "DiffusionPolicyBase":
+        """Load a policy saved by :meth:`save_pretrained` (CPU by default; no CUDA needed)."""
+        meta = read_checkpoint_config(directory)
+        if cls.policy_type and meta["policy_type"] != cls.policy_type:
+            raise CheckpointError(
+                f"{directory} holds a {meta['policy_type']!r} policy, not {cls.policy_type!r}; "
+                "load it with equibot.policies.load_policy() or the matching class"
+            )
+        policy_cls = cls if cls.policy_type else POLICY_TYPES[meta["policy_type"]]
+        try:
+            config = policy_cls.config_class.from_dict(meta["config"])
+        except (TypeError, ValueError, KeyError) as e:
+            raise CheckpointError(f"{directory}/{CONFIG_NAME} holds an invalid config: {e}") from e
+        policy = policy_cls(config)
+        policy.set_normalization(meta["normalization"])
+        state = load_safetensors(Path(directory) / WEIGHTS_NAME)
+        policy.load_weights(state, source=str(directory))
+        return policy.to(map_location)
+
+    def load_weights(self, state: dict[str, torch.Tensor], source: str = "state dict") -> None:
+        """Load weights, with a clear error naming missing, unexpected or mis-shaped tensors."""
+        own = self.state_dict()
+        missing = sorted(set(own) - set(state))
+        unexpected = sorted(set(state) - set(own))
+        shapes = [f"{k}: {tuple(state[k].shape)} vs {tuple(own[k].shape)}" for k in own if k in state and state[k].shape != own[k].shape]
+        if missing or unexpected or shapes:
+            parts = []
+            if missing:
+                parts.append(f"missing {len(missing)} tensors (e.g. {missing[:3]})")
+            if unexpected:
+                parts.append(f"unexpected {len(unexpected)} tensors (e.g. {unexpected[:3]})")
+            if shapes:
+                parts.append(f"shape mismatches ({'; '.join(shapes[:3])})")
+            raise CheckpointError(f"weights in {source} do not match this policy's architecture: {', '.join(parts)}")
+        self.load_state_dict(state)
+
+
+POLICY_TYPES: dict[str, type[DiffusionPolicyBase]] = {}
+
+
+def register_policy(cls: type[DiffusionPolicyBase]) -> type[DiffusionPolicyBase]:
+    POLICY_TYPES[cls.policy_type] = cls
+    return cls
+
+
+def read_checkpoint_config(directory: str | os.PathLike) -> dict[str, Any]:
+    directory = Path(directory)
+    path = directory / CONFIG_NAME
+    if not directory.is_dir():
+        raise CheckpointError(f"checkpoint directory {directory} does not exist")
+    if not path.is_file():
+        raise CheckpointError(f"{path} is missing: a checkpoint directory needs {CONFIG_NAME} next to {WEIGHTS_NAME}")
+    try:
+        meta = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CheckpointError(f"{path} is truncated or corrupt (not valid JSON: {e})") from e
+    if meta.get("format") != CHECKPOINT_FORMAT or "policy_type" not in meta:
+        raise CheckpointError(f"{path} is not an equibot policy config (no format/policy_type entries)")
+    if meta["policy_type"] not in POLICY_TYPES:
+        raise CheckpointError(f"{path} names an unknown policy type {meta['policy_type']!r}; known: {sorted(POLICY_TYPES)}")
+    return meta
+
+
+def load_policy(directory: str | os.PathLike, map_location: str | torch.device = "cpu") -> DiffusionPolicyBase:
+    """Load any saved policy; the type is read from its ``config.json``."""
+    return DiffusionPolicyBase.from_pretrained(directory, map_location)

@@ -1,0 +1,179 @@
+"""Typed, self-describing policy configurations with named presets.
+
+A config is a dataclass that round-trips through JSON (layouts included), so a checkpoint's
+``config.json`` alone rebuilds the policy. Presets are plain configuration::
+
+    EquiBotConfig.preset("reference")                       # the paper's mobile bimanual setting
+    EquiBotConfig.preset("cpu", state_layout=..., action_layout=..., num_points=16)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+from ..diffusion import CLIP_MODES, SCHEDULERS
+from ..geometry import Layout
+from ..layouts import eef_state_layout, eef_velocity_action_layout
+
+
+def _reference_state() -> Layout:
+    return eef_state_layout(2)
+
+
+def _reference_action() -> Layout:
+    return eef_velocity_action_layout(2)
+
+
+@dataclass
+class PolicyConfig:
+    """Settings shared by every diffusion policy.
+
+    Attributes:
+        state_layout / action_layout: the geometric layouts of the state [S] and action [A] vectors.
+        obs_horizon (Ho), pred_horizon (Hp), action_horizon (Ha): observe Ho frames, predict Hp
+            actions, execute the first Ha of them (receding horizon).
+        num_points: points per cloud that datasets subsample to.
+        encoder_hidden_dim / encoder_layers: point-cloud encoder width and depth.
+        down_dims / kernel_size: U-Net level widths and temporal kernel.
+        diffusion_step_embed_dim: size of the timestep embedding (None: the conditioning size).
+        noise_scheduler: ``"ddpm"`` or ``"ddim"``; num_inference_steps: denoising steps at inference
+            (DDPM-100 is the paper's simulation setting, DDIM-8 its real-robot one).
+        clip_sample: ``"none"``, ``"per_coordinate"`` or ``"per_vector_norm"``; clip_sample_range: the limit.
+    """
+
+    state_layout: Layout = field(default_factory=_reference_state)
+    action_layout: Layout = field(default_factory=_reference_action)
+    obs_horizon: int = 2
+    pred_horizon: int = 16
+    action_horizon: int = 8
+    num_points: int = 1024
+    encoder_hidden_dim: int = 32
+    encoder_layers: int = 4
+    down_dims: tuple[int, ...] = (256, 512, 1024)
+    kernel_size: int = 3
+    diffusion_step_embed_dim: int | None = None
+    cond_predict_scale: bool = True
+    noise_scheduler: str = "ddpm"
+    num_train_timesteps: int = 100
+    beta_schedule: str = "squaredcos_cap_v2"
+    num_inference_steps: int = 100
+    clip_sample: str = "per_vector_norm"
+    clip_sample_range: float = 1.0
+
+    PRESETS: ClassVar[dict[str, dict[str, Any]]] = {}
+
+    def __post_init__(self) -> None:
+        if isinstance(self.state_layout, (list, tuple)):
+            self.state_layout = Layout(self.state_layout)
+        if isinstance(self.action_layout, (list, tuple)):
+            self.action_layout = Layout(self.action_layout)
+        self.down_dims = tuple(int(d) for d in self.down_dims)
+        self.validate()
+
+    def validate(self) -> None:
+        if self.noise_scheduler not in SCHEDULERS:
+            raise ValueError(f"noise_scheduler must be one of {SCHEDULERS}, got {self.noise_scheduler!r}")
+        if self.clip_sample not in CLIP_MODES:
+            raise ValueError(f"clip_sample must be one of {CLIP_MODES}, got {self.clip_sample!r}")
+        if not 1 <= self.num_inference_steps <= self.num_train_timesteps:
+            raise ValueError(
+                f"num_inference_steps={self.num_inference_steps} must lie in [1, num_train_timesteps={self.num_train_timesteps}]"
+            )
+        if not 1 <= self.action_horizon <= self.pred_horizon:
+            raise ValueError(f"action_horizon={self.action_horizon} must lie in [1, pred_horizon={self.pred_horizon}]")
+        if self.obs_horizon < 1:
+            raise ValueError("obs_horizon must be at least 1")
+        factor = 2 ** (len(self.down_dims) - 1)
+        if self.pred_horizon % factor:
+            raise ValueError(
+                f"pred_horizon={self.pred_horizon} must be divisible by {factor}: the U-Net halves the time axis "
+                f"{len(self.down_dims) - 1} times (down_dims={list(self.down_dims)})"
+            )
+
+    # ---- presets ---------------------------------------------------------------------------
+    @classmethod
+    def preset(cls, name: str, **overrides: Any) -> "PolicyConfig":
+        """A named preset with keyword overrides (any field)."""
+        if name not in cls.PRESETS:
+            raise ValueError(f"unknown {cls.__name__} preset {name!r}; available: {sorted(cls.PRESETS)}")
+        kwargs = dict(cls.PRESETS[name])
+        unknown = set(overrides) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise ValueError(f"{cls.__name__} has no fields {sorted(unknown)}")
+        kwargs.update(overrides)
+        return cls(**kwargs)
+
+    # ---- serialisation ---------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            out[f.name] = v.to_dict() if isinstance(v, Layout) else (list(v) if isinstance(v, tuple) else v)
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "PolicyConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - names
+        if unknown:
+            raise ValueError(f"config has fields {sorted(unknown)} that {cls.__name__} does not know (a newer equibot?)")
+        kw = dict(data)
+        for key in ("state_layout", "action_layout"):
+            if key in kw:
+                kw[key] = Layout.from_dict(kw[key])
+        return cls(**kw)
+
+    def replace(self, **changes: Any) -> "PolicyConfig":
+        return dataclasses.replace(self, **changes)
+
+
+_SMALL = dict(down_dims=(64, 128, 256), num_points=256)
+_TINY = dict(down_dims=(16, 32), encoder_hidden_dim=8, num_points=32, pred_horizon=8, action_horizon=4,
+             num_train_timesteps=10, num_inference_steps=10)
+
+
+@dataclass
+class EquiBotConfig(PolicyConfig):
+    """EquiBot: SIM(3) encoder + SO(3)-equivariant U-Net.
+
+    Extra attributes:
+        encoder_latent_dim: c, channels of the equivariant latent; knn: neighbours in the edge layer.
+        action_scale_stat: how the action scale of the joint normalisation is measured ("max" or "mean").
+    """
+
+    encoder_latent_dim: int = 32
+    knn: int = 8
+    action_scale_stat: str = "max"
+
+    PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
+        "reference": {},
+        "cpu": dict(_SMALL, noise_scheduler="ddim", num_inference_steps=16),
+        "tiny": dict(_TINY, encoder_latent_dim=8, knn=4),
+    }
+
+    def validate(self) -> None:
+        super().validate()
+        if self.action_layout.count("point") + self.action_layout.count("vector") + self.action_layout.count("direction") == 0:
+            raise ValueError("EquiBot needs at least one geometric (point, vector or direction) action field")
+        if self.action_scale_stat not in ("max", "mean"):
+            raise ValueError(f"action_scale_stat must be 'max' or 'mean', got {self.action_scale_stat!r}")
+
+
+@dataclass
+class DiffusionPolicyConfig(PolicyConfig):
+    """The Diffusion Policy baseline: PointNet encoder + the standard conditional U-Net.
+
+    Defaults follow the reference baseline: additive FiLM and per-coordinate clipping.
+    """
+
+    cond_predict_scale: bool = False
+    clip_sample: str = "per_coordinate"
+    n_groups: int = 8
+
+    PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
+        "reference": {},
+        "cpu": dict(_SMALL, noise_scheduler="ddim", num_inference_steps=16),
+        "tiny": dict(_TINY, n_groups=4),
+    }

@@ -1,0 +1,84 @@
+"""The Diffusion Policy baseline (Chi et al.) on point clouds, as in the EquiBot paper.
+
+A PointNet encoder (max-pooled, no centring) maps each normalised frame to a feature vector; the
+global conditioning is [feature, normalised state] per frame, flattened over the Ho frames; the
+standard conditional U-Net denoises the normalised action chunk [B, Hp, A]. Every dimension of the
+cloud (per axis), state and action is min-max normalised to [-1, 1] over the training set. The
+layouts are used only for their sizes: nothing here is equivariant.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+from ..data.normalize import Normalizer, fit_minmax
+from ..nn.pointnet import PointNetEncoder
+from ..nn.unet1d import ConditionalUnet1D
+from .base import DiffusionPolicyBase, register_policy
+from .config import DiffusionPolicyConfig
+
+
+@register_policy
+class DiffusionPolicy(DiffusionPolicyBase):
+    """Point-cloud Diffusion Policy: PointNet + conditional U-Net, per-dimension normalisation."""
+
+    policy_type = "dp"
+    config_class = DiffusionPolicyConfig
+
+    def __init__(self, config: DiffusionPolicyConfig):
+        super().__init__(config)
+        h = config.encoder_hidden_dim
+        obs_dim = h + config.state_layout.size
+        cond_dim = config.obs_horizon * obs_dim
+        self.encoder = PointNetEncoder(3, h, h, config.encoder_layers)
+        self.noise_pred_net = ConditionalUnet1D(
+            input_dim=config.action_layout.size,
+            global_cond_dim=cond_dim,
+            diffusion_step_embed_dim=config.diffusion_step_embed_dim or cond_dim,
+            down_dims=config.down_dims,
+            kernel_size=config.kernel_size,
+            n_groups=config.n_groups,
+            cond_predict_scale=config.cond_predict_scale,
+        )
+        self.set_normalization(None)
+
+    def set_normalization(self, stats: dict[str, Any] | None) -> None:
+        """Set ``{"pc": {...}, "state": {...}, "action": {...}}`` normalisers; None = identity."""
+        cfg = self.config
+        if stats is None:
+            self.pc_normalizer = Normalizer.identity(3)
+            self.state_normalizer = Normalizer.identity(cfg.state_layout.size)
+            self.action_normalizer = Normalizer.identity(cfg.action_layout.size)
+            return
+        norms = {k: v if isinstance(v, Normalizer) else Normalizer.from_dict(v) for k, v in stats.items()}
+        for key, dim in (("pc", 3), ("state", cfg.state_layout.size), ("action", cfg.action_layout.size)):
+            if key not in norms or norms[key].dim != dim:
+                raise ValueError(f"DP normalisation needs a {dim}-d {key!r} normaliser")
+        self.pc_normalizer, self.state_normalizer, self.action_normalizer = norms["pc"], norms["state"], norms["action"]
+
+    def normalization_dict(self) -> dict[str, Any]:
+        return {"pc": self.pc_normalizer.to_dict(), "state": self.state_normalizer.to_dict(), "action": self.action_normalizer.to_dict()}
+
+    def set_normalization_from_data(self, pc: np.ndarray, state: np.ndarray, action: np.ndarray) -> None:
+        cfg = self.config
+        self.set_normalization(
+            {"pc": fit_minmax(pc, 3), "state": fit_minmax(state, cfg.state_layout.size), "action": fit_minmax(action, cfg.action_layout.size)}
+        )
+
+    def _encode(self, pc: torch.Tensor, state: torch.Tensor) -> dict[str, torch.Tensor]:
+        b, ho, n, _ = pc.shape
+        feats = self.encoder(self.pc_normalizer.normalize(pc).reshape(b * ho, n, 3)).reshape(b, ho, -1)
+        cond = torch.cat([feats, self.state_normalizer.normalize(state)], dim=-1).reshape(b, -1)
+        return {"global_cond": cond}
+
+    def to_canonical(self, action: torch.Tensor, ctx: dict[str, torch.Tensor]) -> torch.Tensor:
+        return self.action_normalizer.normalize(action)
+
+    def from_canonical(self, x: torch.Tensor, ctx: dict[str, torch.Tensor]) -> torch.Tensor:
+        return self.action_normalizer.unnormalize(x)
+
+    def _predict_noise(self, x_t: torch.Tensor, t: torch.Tensor, ctx: dict[str, torch.Tensor]) -> torch.Tensor:
+        return self.noise_pred_net(x_t, t, ctx["global_cond"])
