@@ -186,6 +186,11 @@ class DiffusionPolicyBase(nn.Module):
         eps = self._predict_noise(x_t, timesteps, ctx)
         return torch.mean((eps - noise) ** 2)
 
+    def forward(self, batch: dict[str, torch.Tensor], noise: torch.Tensor | None = None,
+                timesteps: torch.Tensor | None = None) -> torch.Tensor:
+        """The training loss (so that data-parallel wrappers, which hook ``forward``, see it)."""
+        return self.compute_loss(batch, noise=noise, timesteps=timesteps)
+
     # ------------------------------------------------------------------ inference
     @torch.no_grad()
     def predict_action_chunk(
