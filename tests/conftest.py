@@ -1,0 +1,29 @@
+"""Shared test helpers: random SIM(3) elements and relative errors (float64 where exactness is checked)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from equibot.geometry import SIM3
+
+torch.set_num_threads(min(2, torch.get_num_threads()))
+
+
+def rel_err(a: torch.Tensor, b: torch.Tensor) -> float:
+    """||a - b|| / ||b|| (b is the expected value)."""
+    a, b = a.detach(), b.detach()
+    return float((a - b).norm() / b.norm().clamp_min(1e-300))
+
+
+@pytest.fixture
+def sim3() -> SIM3:
+    """A random element with full-SO(3) rotation, scale in [0.5, 2] and a translation."""
+    return SIM3.random(rotation="so3", scale=(0.5, 2.0), translation=1.0, generator=np.random.default_rng(1234))
+
+
+def rotate_channels(v: torch.Tensor, R: np.ndarray) -> torch.Tensor:
+    """Rotate vector features [B, C, 3, ...] by R (xyz axis 2)."""
+    Rt = torch.as_tensor(R, dtype=v.dtype)
+    return torch.einsum("ij,bcj...->bci...", Rt, v)

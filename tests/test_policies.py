@@ -1,0 +1,183 @@
+"""Policy unit: parameter counts, learning, checkpoints, and clear errors on bad input."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from equibot import DiffusionPolicy, DiffusionPolicyConfig, EquiBotConfig, EquiBotPolicy, Layout
+from equibot.policies import CheckpointError, load_policy
+
+POLICIES = [(EquiBotConfig, EquiBotPolicy), (DiffusionPolicyConfig, DiffusionPolicy)]
+
+
+def _batch(cfg, b=4, n=32, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return {
+        "pc": torch.randn(b, cfg.obs_horizon, n, 3, generator=g),
+        "state": torch.randn(b, cfg.obs_horizon, cfg.state_layout.size, generator=g),
+        "action": torch.randn(b, cfg.pred_horizon, cfg.action_layout.size, generator=g),
+    }
+
+
+def _obs(batch):
+    return {"pc": batch["pc"], "state": batch["state"]}
+
+
+@pytest.mark.parametrize("config_cls, policy_cls, expected", [(EquiBotConfig, EquiBotPolicy, 118_190_930), (DiffusionPolicyConfig, DiffusionPolicy, 40_134_002)])
+def test_reference_parameter_counts(config_cls, policy_cls, expected):
+    cfg = config_cls.preset("reference")
+    assert (cfg.obs_horizon, cfg.pred_horizon, cfg.action_horizon, cfg.num_points) == (2, 16, 8, 1024)
+    assert cfg.state_layout.size == 26 and cfg.action_layout.size == 14 and cfg.down_dims == (256, 512, 1024)
+    policy = policy_cls(cfg)
+    assert sum(p.numel() for p in policy.parameters() if p.requires_grad) == expected
+
+
+@pytest.mark.parametrize("config_cls, policy_cls", POLICIES)
+def test_fresh_policy_predicts_with_identity_normalisation(config_cls, policy_cls):
+    cfg = config_cls.preset("tiny")
+    policy = policy_cls(cfg).eval()
+    out = policy.predict_action_chunk(_obs(_batch(cfg)), generator=torch.Generator().manual_seed(0))
+    assert out.shape == (4, cfg.pred_horizon, cfg.action_layout.size) and torch.isfinite(out).all()
+    assert policy.config is cfg
+
+
+@pytest.mark.parametrize("config_cls, policy_cls", POLICIES)
+def test_overfits_a_tiny_dataset(config_cls, policy_cls):
+    """Four (observation, action, noise, timestep) samples are memorised: the loss falls >= 10x."""
+    torch.manual_seed(0)
+    cfg = config_cls.preset("tiny")
+    policy = policy_cls(cfg)
+    g = torch.Generator().manual_seed(0)
+    batch = _batch(cfg, b=4)
+    noise = torch.randn(batch["action"].shape, generator=g)
+    t = torch.randint(0, cfg.num_train_timesteps, (4,), generator=g)
+    opt = torch.optim.AdamW(policy.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(150):
+        loss = policy.compute_loss(batch, noise=noise, timesteps=t)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < losses[0] / 10
+
+
+@pytest.mark.parametrize("config_cls, policy_cls", POLICIES)
+def test_save_load_is_bit_identical(tmp_path, config_cls, policy_cls):
+    cfg = config_cls.preset("tiny")
+    policy = policy_cls(cfg).eval()
+    rng = np.random.default_rng(0)
+    policy.set_normalization_from_data(rng.normal(size=(10, 32, 3)), rng.normal(size=(10, cfg.state_layout.size)), rng.normal(size=(10, cfg.action_layout.size)))
+    policy.save_pretrained(tmp_path / "ckpt")
+    assert sorted(p.name for p in (tmp_path / "ckpt").iterdir()) == ["config.json", "model.safetensors"]
+    loaded = policy_cls.from_pretrained(tmp_path / "ckpt")
+    also = load_policy(tmp_path / "ckpt")
+    assert type(also) is policy_cls and loaded.config.to_dict() == cfg.to_dict()
+    obs = _obs(_batch(cfg))
+    a = policy.predict_action_chunk(obs, generator=torch.Generator().manual_seed(1))
+    b = loaded.predict_action_chunk(obs, generator=torch.Generator().manual_seed(1))
+    assert torch.equal(a, b)
+    meta = json.loads((tmp_path / "ckpt" / "config.json").read_text())
+    assert meta["policy_type"] == policy_cls.policy_type and "normalization" in meta
+    assert meta["config"]["state_layout"][0]["kind"] in ("point", "direction", "vector", "scalar")
+
+
+def test_select_action_receding_horizon():
+    cfg = EquiBotConfig.preset("tiny")
+    policy = EquiBotPolicy(cfg).eval()
+    b = _batch(cfg, b=1)
+    policy.reset()
+    calls = []
+    original = policy.predict_action_chunk
+    policy.predict_action_chunk = lambda obs, generator=None: calls.append(obs["pc"].shape) or original(obs, generator=generator)
+    for _ in range(cfg.action_horizon + 1):
+        a = policy.select_action({"pc": b["pc"][:, 0], "state": b["state"][:, 0]})
+        assert a.shape == (1, cfg.action_layout.size)
+    assert len(calls) == 2 and calls[0] == (1, cfg.obs_horizon, 32, 3)
+
+
+# ---------------------------------------------------------------------------------- bad input
+def _tiny():
+    cfg = EquiBotConfig.preset("tiny")
+    return cfg, EquiBotPolicy(cfg).eval()
+
+
+@pytest.mark.parametrize(
+    "mutate, message",
+    [
+        (lambda o: o["pc"].__setitem__((0, 0, 0, 0), float("nan")), "NaN or inf"),
+        (lambda o: o["state"].__setitem__((0, 0, 0), float("inf")), "NaN or inf"),
+        (lambda o: o.__setitem__("pc", o["pc"][:, :, :0]), "empty"),
+        (lambda o: o.__setitem__("pc", torch.ones_like(o["pc"])), "degenerate"),
+        (lambda o: o.__setitem__("pc", o["pc"][:, :, :3]), "at least k=4"),
+        (lambda o: o.__setitem__("state", o["state"][..., :-1]), "last dimension"),
+        (lambda o: o.__setitem__("pc", o["pc"][:, :1]), "obs_horizon"),
+        (lambda o: o.pop("state"), "missing 'state'"),
+    ],
+    ids=["nan_pc", "inf_state", "empty", "degenerate", "fewer_than_k", "state_size", "horizon", "missing_key"],
+)
+def test_bad_observations_get_clear_errors(mutate, message):
+    cfg, policy = _tiny()
+    obs = _obs(_batch(cfg))
+    mutate(obs)
+    with pytest.raises((ValueError, KeyError), match=message):
+        policy.predict_action_chunk(obs)
+
+
+def test_bad_batch_action_shape():
+    cfg, policy = _tiny()
+    batch = _batch(cfg)
+    batch["action"] = batch["action"][:, :3]
+    with pytest.raises(ValueError, match="action must have shape"):
+        policy.compute_loss(batch)
+
+
+def test_checkpoint_errors(tmp_path):
+    cfg, policy = _tiny()
+    policy.save_pretrained(tmp_path / "ok")
+    with pytest.raises(CheckpointError, match="does not exist"):
+        EquiBotPolicy.from_pretrained(tmp_path / "nothing")
+    # truncated weights
+    (tmp_path / "trunc").mkdir()
+    (tmp_path / "trunc" / "config.json").write_text((tmp_path / "ok" / "config.json").read_text())
+    data = (tmp_path / "ok" / "model.safetensors").read_bytes()
+    (tmp_path / "trunc" / "model.safetensors").write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match="truncated or corrupt"):
+        EquiBotPolicy.from_pretrained(tmp_path / "trunc")
+    # corrupt config
+    (tmp_path / "trunc" / "config.json").write_text('{"format": "equibot-pol')
+    with pytest.raises(CheckpointError, match="not valid JSON"):
+        EquiBotPolicy.from_pretrained(tmp_path / "trunc")
+    # wrong class
+    with pytest.raises(CheckpointError, match="not 'dp'"):
+        DiffusionPolicy.from_pretrained(tmp_path / "ok")
+    # weights that do not match the config's architecture
+    meta = json.loads((tmp_path / "ok" / "config.json").read_text())
+    meta["config"]["down_dims"] = [8, 16]
+    (tmp_path / "arch").mkdir()
+    (tmp_path / "arch" / "config.json").write_text(json.dumps(meta))
+    (tmp_path / "arch" / "model.safetensors").write_bytes(data)
+    with pytest.raises(CheckpointError, match="do not match"):
+        EquiBotPolicy.from_pretrained(tmp_path / "arch")
+
+
+def test_observation_layout_must_match_checkpoint(tmp_path):
+    cfg, policy = _tiny()
+    policy.save_pretrained(tmp_path / "ok")
+    loaded = EquiBotPolicy.from_pretrained(tmp_path / "ok")
+    other = Layout([("pos", "point")])
+    with pytest.raises(ValueError, match="layout"):
+        loaded.predict_action_chunk({"pc": torch.randn(1, 2, 32, 3), "state": torch.randn(1, 2, other.size)})
+
+
+def test_config_errors():
+    with pytest.raises(ValueError, match="unknown EquiBotConfig preset"):
+        EquiBotConfig.preset("huge")
+    with pytest.raises(ValueError, match="clip_sample"):
+        EquiBotConfig.preset("tiny", clip_sample="sometimes")
+    with pytest.raises(ValueError, match="divisible"):
+        EquiBotConfig.preset("tiny", pred_horizon=7)
+    with pytest.raises(ValueError, match="no fields"):
+        EquiBotConfig.preset("tiny", hidden=3)

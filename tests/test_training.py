@@ -1,0 +1,109 @@
+"""The trainer: exact resume, data-parallel equivalence, metrics and atomic checkpoints."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from equibot import EquiBotConfig, EquiBotPolicy
+from equibot.data.store import EpisodeStore
+from equibot.data.windows import WindowDataset
+from equibot.policies import load_policy
+from equibot.training import EMA, TrainConfig, Trainer
+
+CFG = EquiBotConfig.preset("tiny")
+HERE = Path(__file__).parent
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory) -> str:
+    path = tmp_path_factory.mktemp("store") / "demos.zarr"
+    st = EpisodeStore.create(path, CFG.state_layout, CFG.action_layout, num_points=40)
+    rng = np.random.default_rng(0)
+    for _ in range(2):
+        st.append_episode(rng.normal(size=(12, 40, 3)), rng.normal(size=(12, CFG.state_layout.size)), rng.normal(size=(12, CFG.action_layout.size)))
+    st.close()
+    return str(path)
+
+
+def _trainer(store, run_dir, resume=False, steps=6):
+    torch.manual_seed(123)
+    ds = WindowDataset(store, CFG.obs_horizon, CFG.pred_horizon, num_points=32)
+    tc = TrainConfig(steps=steps, batch_size=8, warmup_steps=2, log_every=1, save_every=100)
+    return Trainer(EquiBotPolicy(CFG), ds, tc, run_dir, resume=resume, progress=False)
+
+
+def test_interrupted_run_resumes_exactly(store, tmp_path):
+    full = _trainer(store, tmp_path / "a").train()["losses"]
+    first = _trainer(store, tmp_path / "b").train(stop_after=4)["losses"]
+    resumed = _trainer(store, tmp_path / "b", resume=True)
+    assert resumed.step == 4
+    rest = resumed.train()["losses"]
+    assert first + rest == full  # bit-identical losses
+
+
+def test_run_directory_artefacts(store, tmp_path):
+    trainer = _trainer(store, tmp_path / "run", steps=4)
+    trainer.train()
+    run = tmp_path / "run"
+    lines = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [m["step"] for m in lines] == [1, 2, 3, 4] and all(np.isfinite(m["loss"]) for m in lines)
+    assert json.loads((run / "train_config.json").read_text())["steps"] == 4
+    latest = (run / "checkpoints" / "latest").read_text()
+    policy = load_policy(run / "checkpoints" / latest)
+    assert policy.normalization_dict()["target_norm"] > 0  # statistics fitted on the data
+    # a half-written temporary directory left by a crash does not disturb loading or resuming
+    (run / "training_state" / ".tmp-step_0000009-1").mkdir()
+    assert _trainer(store, run, resume=True, steps=4).step == 4
+
+
+def test_checkpoint_holds_ema_weights(store, tmp_path):
+    trainer = _trainer(store, tmp_path / "run", steps=3)
+    trainer.train()
+    saved = load_policy(tmp_path / "run" / "checkpoints" / "step_0000003")
+    ema = trainer.ema_policy()
+    for (k, a), (_, b) in zip(saved.state_dict().items(), ema.state_dict().items()):
+        assert torch.equal(a, b), k
+
+
+def test_ema_schedule_follows_the_reference():
+    ema = EMA(torch.nn.Linear(2, 2), power=0.75)
+    decays = []
+    for _ in range(4):
+        ema.num_updates += 1
+        decays.append(ema.decay())
+    assert decays[:2] == [0.0, 0.0]
+    assert decays[2] == pytest.approx(1 - 2**-0.75) and decays[3] == pytest.approx(1 - 3**-0.75)
+
+
+def test_horizon_mismatch_is_explained(store, tmp_path):
+    ds = WindowDataset(store, CFG.obs_horizon, CFG.pred_horizon + 8, num_points=32)
+    with pytest.raises(ValueError, match="horizons"):
+        Trainer(EquiBotPolicy(CFG), ds, TrainConfig(steps=1), tmp_path)
+
+
+def test_two_processes_equal_one_process_on_the_combined_batch(store, tmp_path):
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(HERE) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    single = tmp_path / "single.safetensors"
+    multi = tmp_path / "multi.safetensors"
+    subprocess.run([sys.executable, str(HERE / "ddp_worker.py"), store, str(single)], check=True, env=env, capture_output=True)
+    out = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
+         str(HERE / "ddp_worker.py"), store, str(multi)],
+        check=True, env=env, capture_output=True, text=True,
+    )
+    assert "world=2" in out.stdout
+    a, b = load_file(single), load_file(multi)
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.allclose(a[k], b[k], rtol=0, atol=1e-12), k
+    # and the training really moved the weights
+    torch.manual_seed(0)
+    init = EquiBotPolicy(CFG).double().state_dict()
+    assert any(not torch.allclose(init[k], a[k]) for k in a)
