@@ -121,3 +121,34 @@ def test_knn_matches_brute_force_and_is_chunk_independent():
 def test_knn_needs_k_points():
     with pytest.raises(ValueError, match="at least k=8"):
         knn(torch.randn(1, 5, 3), 8)
+
+
+def test_edge_layer_matches_generic_composition_with_gradients():
+    from equibot.nn.vn import edge_lin_act_mean
+
+    layer = VecLinNormAct(3, 16, F.relu).double()
+    feats = torch.randn(2, 10, 5, 3, 3, dtype=torch.float64, requires_grad=True)  # [B, N, k, C, 3]
+    fast = edge_lin_act_mean(feats, layer)  # [B, N, C, 3]
+    slow = layer(feats.permute(0, 3, 4, 1, 2))[0].mean(-1).permute(0, 3, 1, 2)
+    assert rel_err(fast, slow) < 1e-12
+    params = [feats, *layer.parameters()]
+    for a, b in zip(torch.autograd.grad(fast.sum(), params), torch.autograd.grad(slow.sum(), params)):
+        assert rel_err(a, b) < 1e-10
+
+
+def test_pooled_global_layer_matches_concatenation():
+    from equibot.nn.sim3_encoder import lin_act_with_pooled
+
+    layer = VecLinNormAct(16, 8, F.relu).double()
+    y = torch.randn(2, 8, 3, 20, dtype=torch.float64)
+    slow = layer(torch.cat([y, y.mean(-1, keepdim=True).expand_as(y)], dim=1))[0]
+    assert rel_err(lin_act_with_pooled(layer, y), slow) < 1e-12
+
+
+def test_hand_written_vn_backward_matches_autograd():
+    from equibot.nn.vn import _VNActivation
+
+    for act in (F.relu, F.mish):
+        q = torch.randn(2, 3, 3, 5, dtype=torch.float64, requires_grad=True)
+        k = torch.randn(2, 3, 3, 5, dtype=torch.float64, requires_grad=True)
+        assert torch.autograd.gradcheck(lambda a, b: _VNActivation.apply(a, b, act), (q, k))

@@ -20,28 +20,42 @@ import torch.nn.functional as F
 from torch import nn
 
 from .knn import gather_neighbours, knn
-from .vn import NORM_EPS, VecLinear, VecLinNormAct
+from .vn import NORM_EPS, VecLinear, VecLinNormAct, _channel_matmul, edge_lin_act_mean
 
 
 def edge_features(x: torch.Tensor, k: int) -> torch.Tensor:
-    """kNN graph features of a centred cloud: [B, N, 3] -> [B, 3, 3, N, k].
+    """kNN graph features of a centred cloud: [B, N, 3] -> [B, N, k, 3ch, 3] (edge layout).
 
     Channels: x̂_i × x_j (x̂_i the unit direction of x_i from the centroid, x_j the neighbour's
-    position), x_j − x_i, and x_i. The kNN set includes the point itself.
+    position), x_j − x_i, and x_i. The kNN set includes the point itself. As a VN tensor this is
+    ``feats.permute(0, 3, 4, 1, 2)`` = [B, 3ch, 3, N, k]; the edge layout avoids that copy.
     """
     idx = knn(x, k)
     nbrs = gather_neighbours(x, idx)  # [B, N, k, 3]
     xi = x[:, :, None, :].expand_as(nbrs)
     xi_hat = F.normalize(xi, dim=-1, eps=NORM_EPS)
     cross = torch.cross(xi_hat, nbrs, dim=-1)
-    feats = torch.stack([cross, nbrs - xi, xi], dim=1)  # [B, 3ch, N, k, 3]
-    return feats.permute(0, 1, 4, 2, 3)  # [B, 3ch, 3, N, k]
+    return torch.stack([cross, nbrs - xi, xi], dim=3)  # [B, N, k, 3ch, 3]
+
+
+def lin_act_with_pooled(layer: VecLinNormAct, y: torch.Tensor) -> torch.Tensor:
+    """``layer(cat[y, mean_N(y) broadcast])`` without building the concatenation.
+
+    y [B, h, 3, N] -> [B, h_out, 3, N]. The linear part splits as W_local·y + W_global·mean(y).
+    """
+    h = y.shape[1]
+    w = layer.lin.weight
+    pooled = y.mean(dim=-1)  # [B, h, 3]
+    q = _channel_matmul(w[:, :h], y) + _channel_matmul(w[:, h:], pooled)[..., None]
+    return layer.act(q)
 
 
 class VecPointNet(nn.Module):
     """Vector-neuron PointNet: one kNN edge layer, then local/global layers with mean pooling.
 
-    ``forward(x [B, N, 3]) -> (latent [B, c, 3], per_point [B, c, 3, N])``.
+    ``forward(x [B, N, 3]) -> (latent [B, c, 3], per_point [B, c, 3, N] or None)``; the per-point
+    features are computed only with ``return_per_point=True`` (the policy needs just the latent,
+    and the mean over points commutes with the final linear layer).
     """
 
     def __init__(self, hidden_dim: int = 32, latent_dim: int = 32, num_layers: int = 4, knn: int = 8):
@@ -56,17 +70,18 @@ class VecPointNet(nn.Module):
         # pass; kept so that parameter counts and reference checkpoints match. It gets no gradient.
         self.fc_inv = VecLinear(latent_dim, 3)
 
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, x: torch.Tensor, return_per_point: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
         feats = edge_features(x, self.knn)
-        y = self.conv_in(feats)[0].mean(dim=-1)  # [B, h, 3, N]
+        # conv_in on every edge, averaged over the k neighbours: [B, h, 3, N]
+        y = edge_lin_act_mean(feats, self.conv_in).permute(0, 2, 3, 1).contiguous()
         outs = []
         for local, glob in zip(self.layers, self.global_layers):
-            y = local(y)[0]
-            pooled = y.mean(dim=-1, keepdim=True).expand_as(y)
-            y = glob(torch.cat([y, pooled], dim=1))[0]
+            y = lin_act_with_pooled(glob, local(y)[0])
             outs.append(y)
-        per_point = self.conv_out(torch.cat(outs, dim=1))[0]  # [B, c, 3, N]
-        return per_point.mean(dim=-1), per_point
+        if return_per_point:
+            per_point = self.conv_out(torch.cat(outs, dim=1))[0]  # [B, c, 3, N]
+            return per_point.mean(dim=-1), per_point
+        return self.conv_out(torch.cat([o.mean(dim=-1) for o in outs], dim=1))[0], None
 
 
 class SIM3Encoder(nn.Module):

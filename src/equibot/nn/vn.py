@@ -28,8 +28,18 @@ NORM_EPS = 1e-12
 def _channel_matmul(weight: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     """``weight`` [O, I] applied to the channel axis of ``v`` [B, I, *rest] -> [B, O, *rest]."""
     b, c = v.shape[:2]
-    out = torch.matmul(weight, v.reshape(b, c, -1))
-    return out.reshape(b, weight.shape[0], *v.shape[2:])
+    o = weight.shape[0]
+    x = v.reshape(b, c, -1)
+    m = x.shape[-1]
+    if m >= o:
+        # Many columns per sample (point features): one [O, I] x [I, M] product per sample. Its
+        # weight gradient costs a [B, O, I] buffer, small next to the [B, I, M] input.
+        out = torch.bmm(weight.expand(b, -1, -1), x)
+    else:
+        # Few columns (U-Net conditioning, short sequences): fold the batch into the rows of one
+        # product; the [B*M, I] transposed copy is small and the weight gradient is a single GEMM.
+        out = (x.transpose(1, 2).reshape(b * m, c) @ weight.T).reshape(b, m, o).transpose(1, 2)
+    return out.reshape(b, o, *v.shape[2:])
 
 
 def _linear_on_channels(layer: nn.Linear, s: torch.Tensor) -> torch.Tensor:
@@ -97,13 +107,62 @@ class VecLinear(nn.Module):
 
     def readout(self, v: torch.Tensor) -> torch.Tensor:
         """Invariant scalars [B, s_out, *rest] from vectors [B, v_in, 3, *rest]."""
-        d = F.normalize(self.vs_dir_linear(v)[0], dim=2, eps=NORM_EPS)
-        proj = (v * d).sum(dim=2)  # [B, v_in, *rest]
+        d = _normalize_xyz(self.vs_dir_linear(v)[0])
+        proj = _xyz_dot(v, d).squeeze(2)  # [B, v_in, *rest]
         proj = F.normalize(proj, dim=1, eps=NORM_EPS)
         return _linear_on_channels(self.vs_linear, proj)
 
     def extra_repr(self) -> str:
         return f"v_in={self.v_in}, v_out={self.v_out}, s_in={self.s_in}, s_out={self.s_out}"
+
+
+def _xyz_dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Sum over the xyz axis (dim 2) of a * b, keeping the axis: [B, C, 3, *r] -> [B, C, 1, *r].
+
+    Written as three slice products because a reduction over a middle, strided axis
+    (``linalg.vector_norm(dim=2)``) is several times slower on CPU.
+    """
+    return (a[:, :, 0:1] * b[:, :, 0:1]).add_(a[:, :, 1:2] * b[:, :, 1:2]).add_(a[:, :, 2:3] * b[:, :, 2:3])
+
+
+class _VNActivation(torch.autograd.Function):
+    """``q + (act(p) - p) k_hat`` with ``k_hat = k / max(|k|, eps)`` and ``p = <q, k_hat>``.
+
+    Computed as ``q + c·k`` with the invariant scalar ``c = (act(p) - p) / |k|`` so that most of
+    the work happens on [B, C, 1, *rest] scalars. A hand-written backward keeps only ``q`` and ``k``
+    (autograd would keep about six tensors of q's size) and recomputes the rest; this matters on
+    large feature maps. Gradients (u = k_hat, a = act(p) - p, a' = act'(p) - 1, g the output
+    gradient): ``dq = g + a' (g·u) u`` and ``dk = (G - (G·u) u) / |k|`` with ``G = a g + a' (g·u) q``.
+    """
+
+    @staticmethod
+    def forward(ctx, q, k, act):
+        norm = _xyz_dot(k, k).sqrt_().clamp_min_(NORM_EPS)
+        p = _xyz_dot(q, k).div_(norm)
+        coef = (act(p) - p).div_(norm)
+        ctx.save_for_backward(q, k)
+        ctx.act = act
+        return torch.addcmul(q, coef, k)
+
+    @staticmethod
+    def backward(ctx, grad):
+        q, k = ctx.saved_tensors
+        grad = grad.contiguous()  # e.g. the broadcast gradient of a following mean
+        norm = _xyz_dot(k, k).sqrt_().clamp_min_(NORM_EPS)
+        inv = norm.reciprocal()
+        p = _xyz_dot(q, k).mul_(inv)
+        with torch.enable_grad():
+            p_ = p.detach().requires_grad_(True)
+            y = ctx.act(p_)
+            (dact,) = torch.autograd.grad(y, p_, torch.ones_like(y))
+        a = y.detach() - p
+        a_prime = dact - 1
+        gu = _xyz_dot(grad, k).mul_(inv)  # g·u
+        s = a_prime * gu  # a' (g·u)
+        grad_q = torch.addcmul(grad, s * inv, k)  # g + a'(g·u) u
+        big = torch.addcmul(a * grad, s, q)  # G
+        grad_k = torch.addcmul(big, _xyz_dot(big, k).mul_(-inv * inv), k).mul_(inv)
+        return grad_q, grad_k, None
 
 
 def vn_activation(q: torch.Tensor, k: torch.Tensor, act: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:
@@ -112,9 +171,12 @@ def vn_activation(q: torch.Tensor, k: torch.Tensor, act: Callable[[torch.Tensor]
     ``q``, ``k``: [B, C, 3, *rest]. With ReLU this keeps q where p >= 0 and otherwise removes the
     component of q along k_hat (the VN-ReLU). Where k ~ 0, k_hat = 0 and the layer is the identity.
     """
-    k_hat = F.normalize(k, dim=2, eps=NORM_EPS)
-    p = (q * k_hat).sum(dim=2, keepdim=True)
-    return q + (act(p) - p) * k_hat
+    return _VNActivation.apply(q, k, act)
+
+
+def _normalize_xyz(x: torch.Tensor) -> torch.Tensor:
+    """x / max(|x|, eps) per channel over the xyz axis (dim 2), as ``F.normalize(x, dim=2)``."""
+    return x / _xyz_dot(x, x).sqrt().clamp_min(NORM_EPS)
 
 
 class VecActivation(nn.Module):
@@ -162,6 +224,72 @@ class VecLinNormAct(nn.Module):
         return out, s_out
 
 
+class _EdgeCoefficient(torch.autograd.Function):
+    """coef = (act(p) - p) / n with n = max(sqrt(nk), eps) and p = qk / n, elementwise.
+
+    ``nk`` = |k|² and ``qk`` = <q, k> per edge and channel. Written with its own backward (two
+    saved tensors, a handful of elementwise ops) because autograd's version of these six ops
+    dominates the encoder's backward pass on the [B, N, k, C] edge tensors.
+    d coef / d qk = a' / n², d coef / d nk = -(a' p + a) / (2 n³) (0 where n is clamped),
+    with a = act(p) - p and a' = act'(p) - 1.
+    """
+
+    @staticmethod
+    def forward(ctx, qk, nk, act):
+        n = nk.clamp_min(0).sqrt_().clamp_min_(NORM_EPS)
+        p = qk / n
+        ctx.save_for_backward(qk, nk)
+        ctx.act = act
+        return (act(p) - p).div_(n)
+
+    @staticmethod
+    def backward(ctx, grad):
+        qk, nk = ctx.saved_tensors
+        n = nk.clamp_min(0).sqrt_().clamp_min_(NORM_EPS)
+        inv = n.reciprocal()
+        p = qk * inv
+        with torch.enable_grad():
+            p_ = p.detach().requires_grad_(True)
+            y = ctx.act(p_)
+            (dact,) = torch.autograd.grad(y, p_, torch.ones_like(y))
+        a = y.detach().sub_(p)
+        a_prime = dact.sub_(1)
+        g = grad * inv * inv  # grad / n²
+        grad_qk = g * a_prime
+        grad_nk = (a_prime.mul_(p).add_(a)).mul_(g).mul_(inv).mul_(-0.5)
+        grad_nk = torch.where(nk > NORM_EPS * NORM_EPS, grad_nk, torch.zeros_like(grad_nk))
+        return grad_qk, grad_nk, None
+
+
+def edge_lin_act_mean(feats: torch.Tensor, layer: "VecLinNormAct") -> torch.Tensor:
+    """``layer`` applied to every edge, then the mean over the neighbours, computed without
+    materialising the [B, C_out, 3, N, k] vector tensors.
+
+    ``feats`` [B, N, k, C_in, 3] (kNN edge features in edge layout, C_in small) -> [B, N, C_out, 3].
+
+    With q = W F and k = V F (V = W_dir W), everything the VN nonlinearity needs per edge and output
+    channel is a quadratic form of the edge's C_in x C_in Gram matrix G = F Fᵀ:
+    |k_c|² = V_cᵀ G V_c and <q_c, k_c> = W_cᵀ G V_c. The output q + coef·k, with the invariant
+    scalar coef_c = (act(p_c) - p_c) / |k_c| and p_c = <q_c, k_c>/|k_c|, averaged over neighbours is
+    W mean(F) + Σ_a V_ca mean(coef_c F_a): scalar work on [B, N, k, C_out] plus small matrix products.
+    It equals the generic composition exactly (a test checks it in float64); it is only faster.
+    """
+    if layer.lin.s_in or layer.lin.s_out:
+        raise ValueError("edge_lin_act_mean supports pure vector layers only")
+    w = layer.lin.weight  # [Co, Ci]
+    v = layer.act.lin_dir.weight @ w  # [Co, Ci]
+    b, n, k, ci, _ = feats.shape
+    gram = (feats @ feats.transpose(-1, -2)).reshape(b, n, k, ci * ci)  # [B, N, k, Ci*Ci]
+    vv = (v[:, :, None] * v[:, None, :]).reshape(-1, ci * ci)  # [Co, Ci*Ci]
+    wv = (w[:, :, None] * v[:, None, :]).reshape(-1, ci * ci)
+    coef = _EdgeCoefficient.apply(gram @ wv.T, gram @ vv.T, layer.act_fn)  # [B, N, k, Co]
+    coef_t = coef.transpose(-1, -2) / k  # [B, N, Co, k]
+    out = w @ feats.mean(dim=2)  # [B, N, Co, 3]
+    for a in range(ci):  # + Σ_a V_ca Σ_j coef_c F_a / k
+        out = out + v[:, a, None] * (coef_t @ feats[..., a, :])
+    return out
+
+
 # --------------------------------------------------------------------------------------------
 # 1-D (temporal) layers on [B, C, 3, L]: the same bias-free convolution for x, y and z.
 # --------------------------------------------------------------------------------------------
@@ -187,10 +315,23 @@ class VecDownsample1d(nn.Module):
 
     def __init__(self, in_channels: int, out_channels: int | None = None, kernel_size: int = 3, stride: int = 2, padding: int = 1):
         super().__init__()
+        # The Conv1d module holds the weights (and names them as the reference does); the forward
+        # pass is an explicit im2col + matrix product, whose backward is much faster on CPU than
+        # convolution_backward for the short sequences (L = 4..16) of a U-Net over action chunks.
         self.conv = nn.Conv1d(in_channels, out_channels or in_channels, kernel_size, stride, padding, bias=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return _unfold_xyz(self.conv(_fold_xyz(x)), x.shape[0])
+        weight = self.conv.weight  # [O, C, k]
+        out_ch, in_ch, k = weight.shape
+        if k == 1 and self.conv.stride[0] == 1 and self.conv.padding[0] == 0:
+            return _channel_matmul(weight[:, :, 0], x)
+        b = x.shape[0]
+        pad = self.conv.padding[0]
+        windows = F.pad(x, (pad, pad)).unfold(-1, k, self.conv.stride[0])  # [B, C, 3, L', k]
+        length = windows.shape[3]
+        cols = windows.permute(0, 2, 3, 1, 4).reshape(b * 3 * length, in_ch * k)
+        out = cols @ weight.reshape(out_ch, in_ch * k).T  # [B*3*L', O]
+        return out.reshape(b, 3, length, out_ch).permute(0, 3, 1, 2)
 
 
 class VecUpsample1d(nn.Module):
