@@ -49,11 +49,20 @@ class VecConditionalResidualBlock1D(nn.Module):
             VecDownsample1d(in_channels, out_channels, 1, 1, 0) if in_channels != out_channels else nn.Identity()
         )
 
-    def forward(self, x: torch.Tensor, cond: torch.Tensor, scalar_cond: torch.Tensor) -> torch.Tensor:
-        """x [B, in, 3, L], cond [B, Vc, 3], scalar_cond [B, Sc] -> [B, out, 3, L]."""
+    def film(self, cond: torch.Tensor, scalar_cond: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """FiLM parameters from the conditioning: (bias [B, out, 3], scale [B, out] or None)."""
+        h, _ = self.cond_encoder_l1(cond, scalar_cond)
+        bias, scale = self.cond_encoder_l2(h)
+        return bias, scale
+
+    def forward(self, x: torch.Tensor, cond: torch.Tensor, scalar_cond: torch.Tensor,
+                film: tuple[torch.Tensor, torch.Tensor | None] | None = None) -> torch.Tensor:
+        """x [B, in, 3, L], cond [B, Vc, 3], scalar_cond [B, Sc] -> [B, out, 3, L].
+
+        ``film`` may hold precomputed :meth:`film` output (then cond and scalar_cond are unused).
+        """
         out = self.blocks[0](x)
-        film, _ = self.cond_encoder_l1(cond, scalar_cond)
-        bias, scale = self.cond_encoder_l2(film)
+        bias, scale = self.film(cond, scalar_cond) if film is None else film
         if self.cond_predict_scale:
             out = scale[:, :, None, None] * out + bias[..., None]
         else:
@@ -117,6 +126,42 @@ class VecConditionalUnet1D(nn.Module):
         if scalar_input_dim > 0:
             self.final_linear = VecLinear(d0, 0, s_out=scalar_input_dim)
 
+    def _blocks(self) -> list[VecConditionalResidualBlock1D]:
+        """Every residual block, in the order the forward pass uses them."""
+        out = []
+        for res1, res2, _ in self.down_modules:
+            out += [res1, res2]
+        out += list(self.mid_modules)
+        for res1, res2, _ in self.up_modules:
+            out += [res1, res2]
+        return out
+
+    def _scalar_cond(self, timestep: torch.Tensor | int, scalar_cond: torch.Tensor | None, b: int, like: torch.Tensor) -> torch.Tensor:
+        t = torch.as_tensor(timestep, device=like.device).to(like.dtype).reshape(-1).expand(b)
+        s_cond = self.diffusion_step_encoder(t)
+        if scalar_cond is not None and scalar_cond.shape[-1] > 0:
+            s_cond = torch.cat([s_cond, scalar_cond], dim=-1)
+        return s_cond
+
+    def precompute_film(self, timesteps: torch.Tensor, cond: torch.Tensor, scalar_cond: torch.Tensor | None) -> list[list]:
+        """FiLM parameters of every block for each of K timesteps, in one batched pass.
+
+        At inference the timesteps are known in advance and the FiLM layers (about 60 % of the
+        weights) do not depend on the noisy sample, so computing them for all K steps at once
+        reads their weights once instead of K times. Returns ``film[k][block] = (bias, scale)``.
+        """
+        k, b = len(timesteps), cond.shape[0]
+        t = torch.as_tensor(timesteps, device=cond.device).to(cond.dtype).repeat_interleave(b)  # [K*B]
+        s_cond = self.diffusion_step_encoder(t)
+        if scalar_cond is not None and scalar_cond.shape[-1] > 0:
+            s_cond = torch.cat([s_cond, scalar_cond.repeat(k, 1)], dim=-1)
+        cond_k = cond.repeat(k, 1, 1)
+        per_block = [blk.film(cond_k, s_cond) for blk in self._blocks()]
+        return [
+            [(bias[i * b:(i + 1) * b], None if scale is None else scale[i * b:(i + 1) * b]) for bias, scale in per_block]
+            for i in range(k)
+        ]
+
     def forward(
         self,
         sample: torch.Tensor,
@@ -124,25 +169,29 @@ class VecConditionalUnet1D(nn.Module):
         scalar_sample: torch.Tensor | None,
         cond: torch.Tensor,
         scalar_cond: torch.Tensor | None,
+        film: list | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """See the module docstring; ``film`` is one entry of :meth:`precompute_film` (optional)."""
         b = sample.shape[0]
-        t = torch.as_tensor(timestep, device=sample.device).to(sample.dtype).reshape(-1).expand(b)
-        s_cond = self.diffusion_step_encoder(t)
-        if scalar_cond is not None and scalar_cond.shape[-1] > 0:
-            s_cond = torch.cat([s_cond, scalar_cond], dim=-1)
+        s_cond = None if film is not None else self._scalar_cond(timestep, scalar_cond, b, sample)
+        films = iter(film) if film is not None else None
+
+        def res(block, h):
+            return block(h, cond, s_cond, None if films is None else next(films))
+
         x = sample.permute(0, 2, 3, 1)  # [B, Cv, 3, L]
         if self.scalar_input_dim > 0:
             x, _ = self.scalar_fusion_module(x, scalar_sample.transpose(1, 2))
         skips = []
         for res1, res2, down in self.down_modules:
-            x = res2(res1(x, cond, s_cond), cond, s_cond)
+            x = res(res2, res(res1, x))
             skips.append(x)
             x = down(x)
         for m in self.mid_modules:
-            x = m(x, cond, s_cond)
+            x = res(m, x)
         for res1, res2, up in self.up_modules:
             x = torch.cat([x, skips.pop()], dim=1)
-            x = up(res2(res1(x, cond, s_cond), cond, s_cond))
+            x = up(res(res2, res(res1, x)))
         eps_scalar = None
         if self.scalar_input_dim > 0:
             eps_scalar = self.final_linear.readout(x).transpose(1, 2)  # [B, L, Cs]

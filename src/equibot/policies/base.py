@@ -111,6 +111,10 @@ class DiffusionPolicyBase(nn.Module):
     def _predict_noise(self, x_t: torch.Tensor, t: torch.Tensor, ctx: dict[str, torch.Tensor]) -> torch.Tensor:
         raise NotImplementedError
 
+    def _prepare_sampling(self, ctx: dict[str, Any], timesteps: torch.Tensor) -> dict[str, Any]:
+        """Hook run once per chunk before the denoising loop (e.g. to precompute conditioning)."""
+        return ctx
+
     def normalization_dict(self) -> dict[str, Any]:
         raise NotImplementedError
 
@@ -216,6 +220,8 @@ class DiffusionPolicyBase(nn.Module):
             initial_noise = torch.randn(shape, generator=generator, dtype=p.dtype, device=p.device)
         elif tuple(initial_noise.shape) != shape:
             raise ValueError(f"initial_noise must have shape {list(shape)}, got {list(initial_noise.shape)}")
+        self.noise_scheduler.set_timesteps(self.config.num_inference_steps)
+        ctx = self._prepare_sampling(ctx, self.noise_scheduler.timesteps)
         x0 = sample_chunk(
             lambda x, t: self._predict_noise(x, t, ctx),
             self.noise_scheduler,

@@ -159,8 +159,13 @@ class EquiBotPolicy(DiffusionPolicyBase):
         v = r.canonicalize(r.vectors(x), ctx["center"], ctx["scale"], inverse=True)
         return self.action_normalizer.unnormalize(r.assemble(v, r.scalars(x), x.shape[-1]))
 
-    def _predict_noise(self, x_t: torch.Tensor, t: torch.Tensor, ctx: dict[str, torch.Tensor]) -> torch.Tensor:
+    def _prepare_sampling(self, ctx: dict[str, Any], timesteps: torch.Tensor) -> dict[str, Any]:
+        films = self.noise_pred_net.precompute_film(timesteps, ctx["cond"], ctx["scalar_cond"])
+        return {**ctx, "film": {int(t): f for t, f in zip(timesteps, films)}}
+
+    def _predict_noise(self, x_t: torch.Tensor, t: torch.Tensor, ctx: dict[str, Any]) -> torch.Tensor:
         r = self.action_routing
         scalars = r.scalars(x_t) if r.num_scalars else None
-        eps_vec, eps_scalar = self.noise_pred_net(r.vectors(x_t), t, scalars, ctx["cond"], ctx["scalar_cond"])
+        film = ctx["film"].get(int(t)) if "film" in ctx and t.dim() == 0 else None
+        eps_vec, eps_scalar = self.noise_pred_net(r.vectors(x_t), t, scalars, ctx["cond"], ctx["scalar_cond"], film=film)
         return r.assemble(eps_vec, eps_scalar, x_t.shape[-1])

@@ -1,0 +1,203 @@
+"""Speed, memory and FLOPs of EquiBot and Diffusion Policy (a benchmark, not a test).
+
+Measures, per policy x configuration x dtype:
+
+* training step (forward, backward, AdamW, EMA) at batch 32 and 8 on random inputs,
+* single-observation chunk latency (batch 1) with DDIM-8 and DDPM-100 (the encoder runs once),
+* peak resident memory of a process doing one of those jobs (each job runs in its own process),
+* counted FLOPs (matrix products and convolutions) of a training step and of one denoising step.
+
+Times are medians over ``--repeats`` runs after one warm-up run. Example (what produced
+benchmarks/README.md)::
+
+    python benchmarks/bench_policies.py --threads 1 --repeats 3 --out benchmarks/results-cpu.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from datetime import date
+
+CONFIGS = {"reference": "reference", "cpu": "cpu"}
+
+
+def _policy(name: str, config: str, **overrides):
+    from equibot import DiffusionPolicy, DiffusionPolicyConfig, EquiBotConfig, EquiBotPolicy
+
+    if name == "equibot":
+        return EquiBotPolicy(EquiBotConfig.preset(config, **overrides))
+    return DiffusionPolicy(DiffusionPolicyConfig.preset(config, **overrides))
+
+
+def _inputs(policy, batch: int):
+    import torch
+
+    cfg = policy.config
+    g = torch.Generator().manual_seed(0)
+    return {
+        "pc": torch.randn(batch, cfg.obs_horizon, cfg.num_points, 3, generator=g),
+        "state": torch.randn(batch, cfg.obs_horizon, cfg.state_layout.size, generator=g),
+        "action": torch.randn(batch, cfg.pred_horizon, cfg.action_layout.size, generator=g),
+    }
+
+
+def _autocast(dtype: str):
+    import torch
+
+    return torch.autocast("cpu", dtype=torch.bfloat16) if dtype == "bf16" else contextlib.nullcontext()
+
+
+def run_job(job: dict) -> dict:
+    """One measurement, in this process."""
+    import torch
+
+    from equibot.training import EMA, _adamw
+
+    torch.set_num_threads(job["threads"])
+    torch.manual_seed(0)
+    overrides = {}
+    if job["kind"] in ("ddim8", "ddpm100"):
+        steps = 8 if job["kind"] == "ddim8" else 100
+        overrides = {"noise_scheduler": "ddim" if steps == 8 else "ddpm", "num_inference_steps": steps}
+    policy = _policy(job["policy"], job["config"], **overrides)
+    out: dict = {"params": sum(p.numel() for p in policy.parameters())}
+    times = []
+    if job["kind"] == "train":
+        batch = _inputs(policy, job["batch"])
+        opt = _adamw(policy.parameters(), 1e-4, 1e-6)
+        ema = EMA(policy)
+
+        def step():
+            with _autocast(job["dtype"]):
+                loss = policy.compute_loss(batch)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            ema.update(policy)
+
+        if job.get("flops"):
+            from torch.utils.flop_counter import FlopCounterMode
+
+            with FlopCounterMode(display=False) as fc:
+                with _autocast(job["dtype"]):
+                    loss = policy.compute_loss(batch)
+                loss.backward()
+            out["gflop"] = fc.get_total_flops() / 1e9
+            opt.zero_grad(set_to_none=True)
+        for i in range(job["repeats"] + 1):
+            t0 = time.perf_counter()
+            step()
+            if i:
+                times.append(time.perf_counter() - t0)
+    else:
+        policy.eval()
+        data = _inputs(policy, 1)
+        obs = {"pc": data["pc"], "state": data["state"]}
+        if job.get("flops"):
+            from torch.utils.flop_counter import FlopCounterMode
+
+            with torch.no_grad():
+                ctx = policy._encode(obs["pc"], obs["state"])
+                x = torch.randn(1, policy.config.pred_horizon, policy.config.action_layout.size)
+                with FlopCounterMode(display=False) as fc:
+                    policy._predict_noise(x, torch.tensor([10]), ctx)
+                out["gflop_denoise_step"] = fc.get_total_flops() / 1e9
+                with FlopCounterMode(display=False) as fc:
+                    policy._encode(obs["pc"], obs["state"])
+                out["gflop_encoder"] = fc.get_total_flops() / 1e9
+        for i in range(job["repeats"] + 1):
+            t0 = time.perf_counter()
+            with torch.no_grad(), _autocast(job["dtype"]):
+                policy.predict_action_chunk(obs, generator=torch.Generator().manual_seed(i))
+            if i:
+                times.append(time.perf_counter() - t0)
+    out["median_s"] = statistics.median(times)
+    out["times_s"] = times
+    out["peak_rss_gib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    return out
+
+
+def _spawn(job: dict) -> dict:
+    env = dict(os.environ, OMP_NUM_THREADS=str(job["threads"]), MKL_NUM_THREADS=str(job["threads"]))
+    proc = subprocess.run([sys.executable, __file__, "--job", json.dumps(job)], capture_output=True, text=True, env=env)
+    if proc.returncode:
+        raise RuntimeError(f"benchmark job {job} failed:\n{proc.stderr[-2000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def _fmt_time(s: float) -> str:
+    return f"{s * 1000:.0f} ms" if s < 1 else f"{s:.2f} s"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--threads", type=int, default=1, help="torch threads per process (default 1)")
+    ap.add_argument("--repeats", type=int, default=3, help="timed runs per measurement (median reported)")
+    ap.add_argument("--policies", nargs="+", default=["equibot", "dp"], choices=["equibot", "dp"])
+    ap.add_argument("--configs", nargs="+", default=["reference", "cpu"], choices=list(CONFIGS))
+    ap.add_argument("--dtypes", nargs="+", default=["fp32", "bf16"], choices=["fp32", "bf16"])
+    ap.add_argument("--kinds", nargs="+", default=["train32", "train8", "ddim8", "ddpm100"],
+                    choices=["train32", "train8", "ddim8", "ddpm100"])
+    ap.add_argument("--out", help="also write the markdown table to this file")
+    ap.add_argument("--job", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.job:
+        print(json.dumps(run_job(json.loads(args.job))))
+        return
+
+    rows = []
+    for config in args.configs:
+        for policy in args.policies:
+            for dtype in args.dtypes:
+                cells = {}
+                for kind in args.kinds:
+                    job = {"policy": policy, "config": config, "dtype": dtype, "threads": args.threads,
+                           "repeats": args.repeats, "flops": dtype == "fp32" and kind in ("train32", "ddim8")}
+                    if kind.startswith("train"):
+                        job.update(kind="train", batch=int(kind[5:]))
+                    else:
+                        job.update(kind=kind)
+                    print(f"[bench] {config} {policy} {dtype} {kind} ...", file=sys.stderr, flush=True)
+                    cells[kind] = _spawn(job)
+                rows.append((config, policy, dtype, cells))
+
+    import torch
+
+    lines = [
+        f"Conditions: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
+        f"{args.threads} thread(s), random inputs, medians of {args.repeats} runs after a warm-up, {date.today()}.",
+        "",
+        "| config | policy | dtype | params | train step B=32 | train step B=8 | peak RSS (train B=32) | chunk DDIM-8 (B=1) | chunk DDPM-100 (B=1) | peak RSS (DDIM-8) | GFLOP train B=32 / denoise step / encoder |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---|",
+    ]
+    for config, policy, dtype, c in rows:
+        def t(kind):
+            return _fmt_time(c[kind]["median_s"]) if kind in c else "–"
+
+        def mem(kind):
+            return f"{c[kind]['peak_rss_gib']:.2f} GiB" if kind in c else "–"
+
+        fl = "–"
+        if "train32" in c and "gflop" in c["train32"] and "ddim8" in c and "gflop_denoise_step" in c["ddim8"]:
+            fl = f"{c['train32']['gflop']:.1f} / {c['ddim8']['gflop_denoise_step']:.2f} / {c['ddim8']['gflop_encoder']:.2f}"
+        params = next(iter(c.values()))["params"]
+        lines.append(f"| {config} | {policy} | {dtype} | {params:,} | {t('train32')} | {t('train8')} | {mem('train32')} | "
+                     f"{t('ddim8')} | {t('ddpm100')} | {mem('ddim8')} | {fl} |")
+    table = "\n".join(lines)
+    print(table)
+    if args.out:
+        with open(args.out, "w") as f:
+            f.write(f"Command: `python benchmarks/bench_policies.py {' '.join(sys.argv[1:])}`\n\n{table}\n")
+
+
+if __name__ == "__main__":
+    main()
