@@ -1,0 +1,289 @@
+"""The ``equibot`` command line.
+
+    equibot quickstart                      # Push T end to end on a laptop: demos, train, OOD eval, table, figure
+    equibot demos --task pusht --num 200 --out data/pusht.zarr
+    equibot train --task pusht --method equibot --data data/pusht.zarr --run runs/pusht/equibot_s0
+    equibot eval  --run runs/pusht/equibot_s0 --setups original R S P RSP --episodes 50
+    equibot report --runs runs/pusht/* --out experiments/pusht
+    equibot import-reference CKPT OUT_DIR   # convert a checkpoint of the authors' code
+
+Every command has ``--help``. Heavy imports happen inside the commands so that ``--help`` is instant.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+SETUP_CHOICES = ["original", "R", "S", "S_uniform", "P", "RSP", "RSP_uniform"]
+
+
+# ------------------------------------------------------------------------------------- demos
+def _demo_worker(args: tuple[str, int]) -> dict:
+    from .tasks import get_task
+
+    task_name, seed = args
+    return get_task(task_name).generate_episode(seed)
+
+
+def generate_demos(task_name: str, num: int, out: Path, workers: int = 2, seed_start: int = 0, max_attempts: int | None = None,
+                   progress: bool = True) -> dict:
+    """Generate ``num`` successful scripted demonstrations into an episode store (resumable).
+
+    Episodes are produced by ``workers`` processes and written by this process alone, one atomic
+    append per episode, so an interrupted run keeps every finished episode; running the same command
+    again continues where it stopped (seeds continue after the largest one already stored).
+    """
+    import multiprocessing as mp
+
+    import numpy as np
+    from tqdm.auto import tqdm
+
+    from .data.store import EpisodeStore
+    from .tasks import get_task
+
+    task = get_task(task_name)
+    out = Path(out)
+    if out.exists():
+        store = EpisodeStore.open(out, "a")
+        if store.state_layout != task.state_layout or store.action_layout != task.action_layout:
+            raise SystemExit(f"{out} holds episodes of another task (layouts differ); choose another --out")
+        done = store.num_episodes
+        seeds_done = store.load(["episode_seed"])["episode_seed"] if done else np.zeros(0, dtype=np.int64)
+        next_seed = int(seeds_done.max()) + 1 if len(seeds_done) else seed_start
+    else:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        store = EpisodeStore.create(
+            out, task.state_layout, task.action_layout, num_points=task.num_points,
+            generator={"task": task_name, "generator": "scripted expert", "seed_start": seed_start, "keep": "successful only"},
+            extra_keys={"episode_seed": ((), np.int64)},
+        )
+        done, next_seed = 0, seed_start
+    max_attempts = max_attempts or 3 * num + 10
+    attempts = kept = 0
+    t0 = time.perf_counter()
+    bar = tqdm(total=num, initial=done, desc=f"demos {task_name}", disable=not progress, dynamic_ncols=True)
+    try:
+        with mp.get_context("spawn").Pool(max(1, workers)) as pool:
+            seeds = iter(range(next_seed, next_seed + max_attempts))
+            for ep in pool.imap(_demo_worker, ((task_name, s) for s in seeds)):
+                attempts += 1
+                if ep["success"]:
+                    t = len(ep["action"])
+                    store.append_episode(ep["pc"], ep["state"], ep["action"], episode_seed=np.full(t, ep["seed"], dtype=np.int64))
+                    done += 1
+                    kept += 1
+                    bar.update(1)
+                bar.set_postfix(success_rate=f"{kept / attempts:.2f}", refresh=False)
+                if done >= num or attempts >= max_attempts:
+                    pool.terminate()
+                    break
+    finally:
+        bar.close()
+        store.close()
+    if done < num:
+        raise SystemExit(f"only {done} of {num} demonstrations succeeded in {attempts} attempts; raise --max-attempts")
+    return {"episodes": done, "attempts": attempts, "kept": kept, "seconds": time.perf_counter() - t0}
+
+
+def cmd_demos(a: argparse.Namespace) -> None:
+    info = generate_demos(a.task, a.num, Path(a.out), a.workers, a.seed, a.max_attempts)
+    print(f"{a.out}: {info['episodes']} episodes ({info['kept']} new of {info['attempts']} attempts, {info['seconds']:.0f} s)")
+
+
+# ------------------------------------------------------------------------------------- train
+def train_run(task_name: str, method_name: str, data: Path, run_dir: Path, seed: int = 0, steps: int | None = None,
+              num_demos: int | None = None, batch_size: int | None = None, resume: bool = False,
+              policy_overrides: dict | None = None, progress: bool = True, stop_after: int | None = None) -> dict:
+    """Train one task x method run into ``run_dir`` (see :mod:`equibot.training` for its layout)."""
+    from .data.augment import AugmentationConfig, AugmentedWindows
+    from .data.windows import WindowDataset
+    from .policies.base import atomic_write_bytes
+    from .tasks import build_policy, get_method, get_task
+    from .training import TrainConfig, Trainer
+
+    task, method = get_task(task_name), get_method(method_name)
+    policy = build_policy(task, method, **(policy_overrides or {}))
+    cfg = policy.config
+    episodes = list(range(num_demos)) if num_demos else None
+    dataset = WindowDataset(data, cfg.obs_horizon, cfg.pred_horizon, num_points=cfg.num_points,
+                            action_padding=task.action_padding, episodes=episodes, seed=seed)
+    dataset.expect_layouts(task.state_layout, task.action_layout)
+    aug = None
+    if method.augment:
+        aug = AugmentationConfig.for_workspace(task.workspace_center, task.workspace_size)
+        dataset = AugmentedWindows(dataset, aug, seed=seed)
+    train_kw = dict(task.train_overrides)
+    train_kw.update({k: v for k, v in dict(steps=steps, batch_size=batch_size).items() if v is not None})
+    train_kw["seed"] = seed
+    train_kw["save_every"] = max(1, train_kw.get("steps", 1000) // 5)
+    tc = TrainConfig(**train_kw)
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    meta = {"task": task_name, "method": method_name, "data": str(data), "num_demos": num_demos, "seed": seed,
+            "augmentation": None if aug is None else aug.__dict__, "policy_config": cfg.to_dict()}
+    atomic_write_bytes(run_dir / "run.json", json.dumps(meta, indent=2, default=list).encode())
+    trainer = Trainer(policy, dataset, tc, run_dir, resume=resume, progress=progress)
+    t0 = time.perf_counter()
+    out = trainer.train(stop_after=stop_after)
+    out["seconds"] = time.perf_counter() - t0
+    return out
+
+
+def cmd_train(a: argparse.Namespace) -> None:
+    out = train_run(a.task, a.method, Path(a.data), Path(a.run), a.seed, a.steps, a.num_demos, a.batch_size, a.resume)
+    print(f"{a.run}: trained to step {out['step']} (last loss {out['last'].get('loss', float('nan')):.4f}, {out['seconds']:.0f} s)")
+
+
+# ------------------------------------------------------------------------------------- eval / report
+def cmd_eval(a: argparse.Namespace) -> None:
+    from .evaluation.protocol import evaluate_run
+    from .evaluation.stats import summarize
+    from .tasks import get_task
+
+    for run in a.run:
+        meta = json.loads((Path(run) / "run.json").read_text())
+        task = get_task(meta["task"])
+        res = evaluate_run(Path(run), task, a.setups, a.episodes, a.checkpoints, num_workers=a.workers, num_videos=a.videos)
+        for setup, eps in res.items():
+            s = summarize(eps)
+            print(f"{run} {setup}: score {s['mean']:.3f} ± {s['std']:.3f}, success {s['success_rate']:.2f} (n={s['n']})")
+
+
+def _group_runs(paths: list[str]) -> dict[str, list[Path]]:
+    groups: dict[str, list[Path]] = {}
+    for p in paths:
+        p = Path(p)
+        meta_path = p / "run.json"
+        if not meta_path.is_file():
+            continue
+        groups.setdefault(json.loads(meta_path.read_text())["method"], []).append(p)
+    if not groups:
+        raise SystemExit(f"no training runs (directories with run.json) among {paths}")
+    return groups
+
+
+def cmd_report(a: argparse.Namespace) -> None:
+    from .evaluation.protocol import aggregate
+    from .evaluation.report import write_results
+
+    groups = _group_runs(a.runs)
+    results = aggregate(groups, a.setups)
+    print(write_results(results, Path(a.out), title=a.title))
+
+
+# ------------------------------------------------------------------------------------- quickstart
+def cmd_quickstart(a: argparse.Namespace) -> None:
+    from .evaluation.protocol import aggregate, evaluate_run
+    from .evaluation.report import write_results
+    from .tasks import get_task
+
+    out = Path(a.out)
+    t0 = time.perf_counter()
+    print(f"[quickstart] Push T: {a.demos} scripted demos, EquiBot and DP ({a.steps} steps each, CPU preset), "
+          f"evaluation on Original and R+S+P ({a.episodes} episodes each). Output: {out}")
+    data = out / "pusht_demos.zarr"
+    generate_demos("pusht", a.demos, data, workers=a.workers)
+    task = get_task("pusht")
+    runs = {}
+    for method in ("equibot", "dp"):
+        run = out / f"{method}_s0"
+        train_run("pusht", method, data, run, seed=0, steps=a.steps, resume=True)
+        evaluate_run(run, task, ["original", "RSP"], a.episodes, 1, num_workers=a.workers, num_videos=1)
+        runs[method] = [run]
+    md = write_results(aggregate(runs, ["original", "RSP"]), out / "report", title="Push T quickstart (CPU)")
+    print(md)
+    print(f"[quickstart] done in {(time.perf_counter() - t0) / 60:.1f} min; table, figure and results.json in {out / 'report'}, "
+          f"rollout GIFs in {out}/*/eval/videos")
+
+
+# ------------------------------------------------------------------------------------- import
+def cmd_import_reference(a: argparse.Namespace) -> None:
+    from .reference_import import main_args
+
+    overrides = {}
+    if a.ddim is not None:
+        overrides = {"noise_scheduler": "ddim", "num_inference_steps": a.ddim}
+    sys.exit(main_args(a.ckpt, a.out_dir, a.policy_type, **overrides))
+
+
+# ------------------------------------------------------------------------------------- parser
+def build_parser() -> argparse.ArgumentParser:
+    from .tasks import METHODS, task_names
+
+    p = argparse.ArgumentParser(prog="equibot", description="SIM(3)-equivariant diffusion policies: demos, training, evaluation.",
+                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    q = sub.add_parser("quickstart", help="Push T end to end in about 15 minutes on 2 CPU cores")
+    q.add_argument("--out", default="runs/quickstart", help="output directory (default: runs/quickstart)")
+    q.add_argument("--demos", type=int, default=60, help="scripted demonstrations to generate (default 60)")
+    q.add_argument("--steps", type=int, default=1500, help="training steps per method (default 1500)")
+    q.add_argument("--episodes", type=int, default=20, help="evaluation episodes per setup (default 20)")
+    q.add_argument("--workers", type=int, default=2, help="worker processes for demos and evaluation")
+    q.set_defaults(func=cmd_quickstart)
+
+    d = sub.add_parser("demos", help="generate scripted demonstrations into an episode store (resumable)")
+    d.add_argument("--task", required=True, choices=task_names())
+    d.add_argument("--num", type=int, default=200, help="successful demonstrations wanted (default 200)")
+    d.add_argument("--out", required=True, help="episode store path (a .zarr directory)")
+    d.add_argument("--workers", type=int, default=2, help="parallel worker processes (default 2)")
+    d.add_argument("--seed", type=int, default=0, help="first environment seed (default 0)")
+    d.add_argument("--max-attempts", type=int, default=None, help="give up after this many episodes (default 3·num+10)")
+    d.set_defaults(func=cmd_demos)
+
+    t = sub.add_parser("train", help="train a policy (task x method preset) into a run directory")
+    t.add_argument("--task", required=True, choices=task_names())
+    t.add_argument("--method", required=True, choices=sorted(METHODS), help="equibot, dp or dp_aug")
+    t.add_argument("--data", required=True, help="episode store made by `equibot demos`")
+    t.add_argument("--run", required=True, help="run directory (config, metrics.jsonl, checkpoints)")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--steps", type=int, default=None, help="training steps (default: the task preset's)")
+    t.add_argument("--batch-size", type=int, default=None)
+    t.add_argument("--num-demos", type=int, default=None, help="train on the first K demonstrations only")
+    t.add_argument("--resume", action="store_true", help="continue from the run directory's latest training state")
+    t.set_defaults(func=cmd_train)
+
+    e = sub.add_parser("eval", help="evaluate runs on OOD setups (fixed seeds, parallel episodes)")
+    e.add_argument("--run", required=True, nargs="+", help="run directories")
+    e.add_argument("--setups", nargs="+", default=["original", "R", "S", "P", "RSP"], choices=SETUP_CHOICES)
+    e.add_argument("--episodes", type=int, default=50, help="episodes per setup and checkpoint (the paper: 10)")
+    e.add_argument("--checkpoints", type=int, default=1, help="evaluate the last K checkpoints (the paper: 5)")
+    e.add_argument("--workers", type=int, default=2)
+    e.add_argument("--videos", type=int, default=2, help="GIF rollouts to save per setup")
+    e.set_defaults(func=cmd_eval)
+
+    r = sub.add_parser("report", help="aggregate evaluated runs into results.json, a markdown table and a bar chart")
+    r.add_argument("--runs", required=True, nargs="+", help="run directories (grouped by the method in run.json)")
+    r.add_argument("--out", required=True, help="output directory")
+    r.add_argument("--setups", nargs="+", default=["original", "R", "S", "P", "RSP"], choices=SETUP_CHOICES)
+    r.add_argument("--title", default="OOD evaluation")
+    r.set_defaults(func=cmd_report)
+
+    i = sub.add_parser("import-reference", help="convert a checkpoint of the EquiBot reference code (weights_only load)")
+    i.add_argument("ckpt", help="reference .pth checkpoint")
+    i.add_argument("out_dir", help="output directory (config.json + model.safetensors)")
+    i.add_argument("--policy-type", choices=["equibot", "dp"], default=None, help="default: detected from the keys")
+    i.add_argument("--ddim", type=int, default=None, metavar="K", help="sample with DDIM-K instead of the reference's DDPM-100")
+    i.set_defaults(func=cmd_import_reference)
+    return p
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = build_parser().parse_args(argv)
+    try:
+        args.func(args)
+    except (ValueError, FileNotFoundError) as e:
+        # Bad input: a clear message, not a stack trace (set EQUIBOT_DEBUG=1 for the trace).
+        if os.environ.get("EQUIBOT_DEBUG"):
+            raise
+        print(f"equibot {args.command}: error: {e}", file=sys.stderr)
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,145 @@
+"""The task side: what the rest of the code needs to know about a task, in one small record.
+
+Diffusion Policy's lesson: N tasks and M methods should cost N + M pieces of code. A
+:class:`TaskSpec` is the whole interface between a task (environment, scripted demonstrator,
+layouts, OOD geometry) and the method side (policies, trainer, evaluation), so adding a task means
+registering one spec; no policy, trainer or evaluation code changes.
+
+Methods are presets too (:data:`METHODS`): ``equibot`` (EquiBotPolicy), ``dp`` (DiffusionPolicy)
+and ``dp_aug`` (DiffusionPolicy trained with SIM(3) data augmentation through the layouts).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+
+from .geometry import Layout
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """Everything the method side needs to know about a task.
+
+    Attributes:
+        name: registry key (``equibot demos --task NAME``).
+        make_env: ``make_env(scene=None | SceneRandomization | setup name) -> gymnasium.Env`` whose
+            observations are ``{"pc": [N, 3], "state": [S]}`` and whose ``info`` carries ``score``
+            (in [0, 1]) and ``success``.
+        generate_episode: ``generate_episode(seed) -> dict(pc [T,N,3], state [T,S], action [T,A],
+            success: bool, ...)`` — one scripted demonstration in a canonical scene.
+        state_layout / action_layout: the geometric layouts of state and action.
+        num_points: points per cloud the policy sees (clouds are subsampled to it).
+        max_episode_steps: evaluation horizon (environment steps).
+        workspace_center / workspace_size: the scene's centre (world units) and extent, used by
+            DP+Aug (rotation and scale about the centre, offset σ = 0.1 × size).
+        action_padding: ``"repeat"`` for absolute targets, ``"zero"`` for velocities.
+        score_key: the ``info`` entry reported as the episode score at its end.
+        policy_overrides: CPU-sized policy settings per method (merged into the policy preset).
+        train_overrides: CPU-sized training settings (merged into :class:`TrainConfig`).
+    """
+
+    name: str
+    make_env: Callable[..., Any]
+    generate_episode: Callable[[int], dict]
+    state_layout: Layout
+    action_layout: Layout
+    num_points: int
+    max_episode_steps: int
+    workspace_center: np.ndarray
+    workspace_size: float
+    action_padding: str = "repeat"
+    score_key: str = "score"
+    policy_overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
+    train_overrides: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """A method: which policy class, which policy preset, and whether to augment the data."""
+
+    name: str
+    policy: str  # "equibot" or "dp"
+    preset: str = "cpu"
+    augment: bool = False
+
+
+METHODS: dict[str, MethodSpec] = {
+    "equibot": MethodSpec("equibot", "equibot"),
+    "dp": MethodSpec("dp", "dp"),
+    "dp_aug": MethodSpec("dp_aug", "dp", augment=True),
+}
+
+_TASKS: dict[str, Callable[[], TaskSpec]] = {}
+
+
+def register_task(name: str):
+    """Decorator: register a zero-argument factory returning the :class:`TaskSpec` (imported lazily)."""
+
+    def deco(factory: Callable[[], TaskSpec]) -> Callable[[], TaskSpec]:
+        _TASKS[name] = factory
+        return factory
+
+    return deco
+
+
+def get_task(name: str) -> TaskSpec:
+    if name not in _TASKS:
+        raise ValueError(f"unknown task {name!r}; available tasks: {sorted(_TASKS)}")
+    return _TASKS[name]()
+
+
+def get_method(name: str) -> MethodSpec:
+    if name not in METHODS:
+        raise ValueError(f"unknown method {name!r}; available methods: {sorted(METHODS)}")
+    return METHODS[name]
+
+
+def task_names() -> list[str]:
+    return sorted(_TASKS)
+
+
+def build_policy(task: TaskSpec, method: MethodSpec, **overrides: Any):
+    """The policy for a task x method: the method's preset with the task's layouts and CPU settings."""
+    from .policies import DiffusionPolicy, DiffusionPolicyConfig, EquiBotConfig, EquiBotPolicy
+
+    kw: dict[str, Any] = dict(state_layout=task.state_layout, action_layout=task.action_layout, num_points=task.num_points)
+    kw.update(task.policy_overrides.get(method.policy, {}))
+    kw.update(overrides)
+    if method.policy == "equibot":
+        return EquiBotPolicy(EquiBotConfig.preset(method.preset, **kw))
+    return DiffusionPolicy(DiffusionPolicyConfig.preset(method.preset, **kw))
+
+
+# ---------------------------------------------------------------------------------------------
+# Registered tasks
+# ---------------------------------------------------------------------------------------------
+
+
+@register_task("pusht")
+def _pusht() -> TaskSpec:
+    from .envs.pusht import PUSHT_ACTION_LAYOUT, PUSHT_STATE_LAYOUT, WORKSPACE_CENTER, WORKSPACE_SIZE, PushTEnv
+    from .experts.pusht import generate_episode
+
+    def make_env(scene=None, render_mode=None):
+        return PushTEnv(scene=scene, horizon=300, render_mode=render_mode)
+
+    # The paper uses 2 encoder layers for Push T (its cloud has 16 points: the block's and the goal's corners).
+    common = dict(encoder_layers=2, down_dims=(64, 128, 256), noise_scheduler="ddim", num_inference_steps=16)
+    return TaskSpec(
+        name="pusht",
+        make_env=make_env,
+        generate_episode=generate_episode,
+        state_layout=PUSHT_STATE_LAYOUT,
+        action_layout=PUSHT_ACTION_LAYOUT,
+        num_points=16,
+        max_episode_steps=300,
+        workspace_center=np.asarray(WORKSPACE_CENTER, dtype=np.float64),
+        workspace_size=float(WORKSPACE_SIZE),
+        action_padding="repeat",
+        score_key="max_score",
+        policy_overrides={"equibot": dict(common, knn=8), "dp": dict(common)},
+        train_overrides=dict(batch_size=64, lr=1e-4, warmup_steps=200),
+    )
