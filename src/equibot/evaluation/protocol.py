@@ -1,0 +1,198 @@
+"""The paper's evaluation protocol for training runs, and the pooling of runs into result cells.
+
+Protocol (``reference-implementation.md`` §7.3, with fixed seeds):
+
+* a training run ``run_dir`` keeps its EMA checkpoints as ``run_dir/checkpoints/step_<7 digits>/``
+  (each loadable by :func:`equibot.policies.load_policy`); the last ``num_checkpoints`` in sorted
+  order are evaluated (the paper: 5);
+* each checkpoint plays ``episodes`` episodes per OOD setup on the FIXED seed list
+  ``range(seed_base, seed_base + episodes)``, the same for every checkpoint, run and method, so all
+  methods see exactly the same scenes (the reference instead continues one RNG across checkpoints;
+  fixed seeds make the comparison paired and the files reproducible);
+* the reported number of a method in a setup is mean ± std of the episode score pooled over
+  training seeds (runs) × checkpoints × episodes (3 × 5 × 10 = 150 rollouts in the paper), see
+  :func:`aggregate` and :func:`equibot.evaluation.stats.summarize`.
+
+Files: ``run_dir/eval/<setup>.json`` (written atomically) holds ``{"format": "equibot-eval",
+"version": 1, "task", "setup", "seeds", "checkpoints", "sample_seed", "episodes": [{"seed",
+"score", "success", "steps", "checkpoint"}, ...]}``; GIFs of the first ``num_videos`` seeds of the
+newest evaluated checkpoint go to ``run_dir/eval/videos/<setup>_seed<seed>_score<score>.gif``.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+from typing import Sequence
+
+from ..tasks import TaskSpec
+from .report import atomic_write_text
+from .rollout import evaluate
+from .stats import summarize
+
+__all__ = ["evaluate_run", "aggregate", "list_checkpoints", "eval_file", "EVAL_FORMAT"]
+
+EVAL_FORMAT = "equibot-eval"
+EVAL_VERSION = 1
+
+
+def list_checkpoints(run_dir: Path) -> list[Path]:
+    """All EMA checkpoint directories ``run_dir/checkpoints/step_*``, oldest first (sorted by name;
+    the step is zero-padded, so name order is step order)."""
+    root = Path(run_dir) / "checkpoints"
+    return sorted(p for p in root.glob("step_*") if p.is_dir())
+
+
+def eval_file(run_dir: Path, setup: str) -> Path:
+    """Where the per-episode results of ``run_dir`` in ``setup`` are stored."""
+    return Path(run_dir) / "eval" / f"{setup}.json"
+
+
+def evaluate_run(
+    run_dir: Path,
+    task: TaskSpec,
+    setups: Sequence[str],
+    episodes: int,
+    num_checkpoints: int = 1,
+    seed_base: int = 100_000,
+    num_workers: int = 2,
+    num_videos: int = 0,
+    progress: bool = True,
+    *,
+    sample_seed: int = 0,
+) -> dict:
+    """Evaluate the last ``num_checkpoints`` checkpoints of a run on every setup.
+
+    Every checkpoint plays the seeds ``range(seed_base, seed_base + episodes)`` in every setup
+    (:func:`~equibot.evaluation.rollout.evaluate` with ``sample_seed``). The per-episode results
+    of a setup (all checkpoints) are written to ``run_dir/eval/<setup>.json`` as soon as the setup
+    is done, replacing an older file; videos of the first ``num_videos`` seeds of the newest
+    checkpoint go to ``run_dir/eval/videos/`` (older GIFs of the same setup are removed first).
+
+    Returns:
+        ``{setup: [episode dict, ...]}``, each episode ``{"seed", "score", "success", "steps",
+        "checkpoint"}`` (checkpoint: the directory name, e.g. ``"step_0020000"``), ordered by
+        checkpoint, then seed.
+    """
+    run_dir = Path(run_dir)
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if num_checkpoints < 1:
+        raise ValueError(f"num_checkpoints must be >= 1, got {num_checkpoints}")
+    ckpts = list_checkpoints(run_dir)
+    if not ckpts:
+        raise FileNotFoundError(
+            f"no checkpoints under {run_dir / 'checkpoints'} (expected step_* directories); train the run first "
+            f"with `equibot train --run {run_dir} ...`"
+        )
+    if len(ckpts) < num_checkpoints:
+        warnings.warn(
+            f"{run_dir} has {len(ckpts)} checkpoints, fewer than the {num_checkpoints} requested; evaluating all of them",
+            stacklevel=2,
+        )
+    ckpts = ckpts[-num_checkpoints:]
+    seeds = list(range(int(seed_base), int(seed_base) + int(episodes)))
+    eval_dir = run_dir / "eval"
+    video_dir = eval_dir / "videos"
+    eval_dir.mkdir(parents=True, exist_ok=True)
+
+    from ..policies import load_policy
+
+    policies = {}
+    out: dict[str, list[dict]] = {}
+    for setup in setups:
+        if num_videos > 0 and video_dir.is_dir():
+            for old in video_dir.glob(f"{setup}_seed*.gif"):
+                old.unlink(missing_ok=True)
+        eps: list[dict] = []
+        for ci, ckpt in enumerate(ckpts):
+            if ckpt.name not in policies:
+                policies[ckpt.name] = load_policy(ckpt)
+            newest = ci == len(ckpts) - 1
+            res = evaluate(
+                policies[ckpt.name],
+                task,
+                setup,
+                seeds,
+                num_workers=num_workers,
+                video_dir=video_dir if newest and num_videos > 0 else None,
+                num_videos=num_videos if newest else 0,
+                sample_seed=sample_seed,
+                progress=progress,
+                desc=f"{run_dir.name} {ckpt.name} {setup}",
+            )
+            eps.extend({**r, "checkpoint": ckpt.name} for r in res)
+        record = {
+            "format": EVAL_FORMAT,
+            "version": EVAL_VERSION,
+            "task": task.name,
+            "setup": setup,
+            "seeds": seeds,
+            "checkpoints": [c.name for c in ckpts],
+            "sample_seed": int(sample_seed),
+            "episodes": eps,
+        }
+        atomic_write_text(eval_file(run_dir, setup), json.dumps(record, indent=1) + "\n")
+        out[setup] = eps
+    return out
+
+
+def _read_episodes(run_dir: Path, setup: str) -> tuple[list[dict], list[int]]:
+    path = eval_file(run_dir, setup)
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"{path} is missing: run {run_dir} has not been evaluated on setup {setup!r}; produce it with "
+            f"`equibot eval --run {run_dir} --setups {setup}`"
+        )
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path} is corrupt ({e}); re-run `equibot eval --run {run_dir} --setups {setup}`") from e
+    eps = data.get("episodes") if isinstance(data, dict) else data
+    if not isinstance(eps, list) or not eps:
+        raise ValueError(f"{path} holds no episodes; re-run `equibot eval --run {run_dir} --setups {setup}`")
+    seeds = data.get("seeds") if isinstance(data, dict) else None
+    if seeds is None:
+        seeds = sorted({int(e["seed"]) for e in eps})
+    return eps, [int(s) for s in seeds]
+
+
+def aggregate(runs: dict[str, Sequence[Path]], setups: Sequence[str]) -> dict:
+    """Pool the stored episodes of each method's runs (training seeds) × checkpoints per setup.
+
+    Args:
+        runs: ``{method: [run_dir, ...]}``; each run must have ``eval/<setup>.json`` for every setup.
+        setups: the setups to aggregate.
+
+    Returns:
+        ``{method: {setup: summarize(all episodes of all its runs)}}``.
+
+    Raises:
+        FileNotFoundError: naming the missing ``eval/<setup>.json`` and the ``equibot eval`` command
+        that produces it. A warning is issued when runs were evaluated on different seed lists
+        (then methods did not see the same scenes).
+    """
+    results: dict[str, dict] = {}
+    seed_lists: dict[str, dict[tuple[int, ...], list[str]]] = {}
+    for method, dirs in runs.items():
+        dirs = list(dirs)
+        if not dirs:
+            raise ValueError(f"method {method!r} has no runs to aggregate")
+        results[method] = {}
+        for setup in setups:
+            pooled: list[dict] = []
+            for run_dir in dirs:
+                eps, seeds = _read_episodes(Path(run_dir), setup)
+                pooled.extend(eps)
+                seed_lists.setdefault(setup, {}).setdefault(tuple(seeds), []).append(str(run_dir))
+            results[method][setup] = summarize(pooled)
+    for setup, lists in seed_lists.items():
+        if len(lists) > 1:
+            desc = "; ".join(f"{len(v)} run(s) with {len(k)} seeds from {k[0] if k else '-'} (e.g. {v[0]})" for k, v in lists.items())
+            warnings.warn(
+                f"setup {setup!r}: runs were evaluated on different seed lists, so methods did not all see the same "
+                f"scenes ({desc}); re-run `equibot eval` with the same --episodes for every run",
+                stacklevel=2,
+            )
+    return results

@@ -1,0 +1,200 @@
+"""Results files of an evaluation: ``results.json``, ``results.md`` and ``results.png``.
+
+``results`` is ``{method: {setup: cell}}`` with cells from :func:`equibot.evaluation.stats.summarize`
+(``mean``, ``std`` (ddof=0), ``success_rate``, ``n``, ``success_ci95``, ``mean_ci95``). The figure
+is a grouped bar chart like the paper's Fig. 4: one group per setup (Original, R, S, P, R+S+P in
+that order when present, then any others), one bar per method (fixed colours), std error bars.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Iterable
+
+__all__ = [
+    "write_results",
+    "method_display_name",
+    "setup_display_name",
+    "order_setups",
+    "order_methods",
+    "atomic_write_text",
+    "METHOD_NAMES",
+    "SETUP_NAMES",
+    "METHOD_COLORS",
+    "SETUP_ORDER",
+]
+
+METHOD_NAMES = {"equibot": "EquiBot", "dp": "DP", "dp_aug": "DP+Aug"}
+SETUP_NAMES = {
+    "original": "Original",
+    "R": "R",
+    "S": "S",
+    "P": "P",
+    "RSP": "R+S+P",
+    "S_uniform": "S (uniform)",
+    "RSP_uniform": "R+S+P (uniform)",
+}
+#: Fixed method colours (EquiBot orange-red, DP blue, DP+Aug green), so figures are comparable.
+METHOD_COLORS = {"equibot": "#d6502b", "dp": "#3b75af", "dp_aug": "#519e3e"}
+_EXTRA_COLORS = ["#8d69b8", "#84584e", "#d57dbe", "#7f7f7f", "#bcbd22", "#17becf"]
+SETUP_ORDER = ["original", "R", "S", "P", "RSP"]
+METHOD_ORDER = ["equibot", "dp", "dp_aug"]
+_CELL_KEYS = ("mean", "std", "success_rate", "n")
+
+
+def method_display_name(method: str) -> str:
+    return METHOD_NAMES.get(method, method)
+
+
+def setup_display_name(setup: str) -> str:
+    return SETUP_NAMES.get(setup, setup)
+
+
+def _ordered(keys: Iterable[str], preferred: list[str]) -> list[str]:
+    keys = list(dict.fromkeys(keys))
+    return [k for k in preferred if k in keys] + [k for k in keys if k not in preferred]
+
+
+def order_setups(setups: Iterable[str]) -> list[str]:
+    """original, R, S, P, RSP first (those present), then the others in their given order."""
+    return _ordered(setups, SETUP_ORDER)
+
+
+def order_methods(methods: Iterable[str]) -> list[str]:
+    """equibot, dp, dp_aug first (those present), then the others in their given order."""
+    return _ordered(methods, METHOD_ORDER)
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write ``text`` so that readers see the old or the new file, never a partial one (tmp + os.replace)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _check(results: dict) -> None:
+    if not isinstance(results, dict) or not results:
+        raise ValueError("results must be a non-empty {method: {setup: cell}} dict")
+    for m, row in results.items():
+        if not isinstance(row, dict):
+            raise ValueError(f"results[{m!r}] must be a {{setup: cell}} dict, got {type(row).__name__}")
+        for s, cell in row.items():
+            missing = [k for k in _CELL_KEYS if k not in cell]
+            if missing:
+                raise ValueError(f"results[{m!r}][{s!r}] lacks {missing}; build cells with equibot.evaluation.stats.summarize")
+
+
+def _markdown(results: dict, methods: list[str], setups: list[str], title: str, task_key: str | None) -> str:
+    ns = {int(cell["n"]) for row in results.values() for cell in row.values()}
+    uniform_n = len(ns) == 1
+    lines = [f"# {title}", ""]
+    if task_key:
+        lines += [f"Task: `{task_key}`", ""]
+    lines.append("| Method | " + " | ".join(setup_display_name(s) for s in setups) + " |")
+    lines.append("|---|" + "---|" * len(setups))
+    for m in methods:
+        cells = []
+        for s in setups:
+            c = results[m].get(s)
+            if c is None:
+                cells.append("—")
+                continue
+            text = f"{c['mean']:.3f} ± {c['std']:.3f} ({100 * c['success_rate']:.0f} %)"
+            if not uniform_n:
+                text += f" n={int(c['n'])}"
+            cells.append(text)
+        lines.append(f"| {method_display_name(m)} | " + " | ".join(cells) + " |")
+    lines.append("")
+    n_text = f"n = {ns.pop()} episodes per cell" if uniform_n else "n = episodes per cell as shown"
+    lines.append(
+        f"Cells: mean ± std of the episode score (population std, ddof=0) and the success rate; {n_text} "
+        "(pooled over training seeds × checkpoints × episodes). 95 % intervals are in results.json."
+    )
+    lines.append("")
+    return "\n".join(lines)
+
+
+def _plot(results: dict, methods: list[str], setups: list[str], title: str, path: Path) -> None:
+    # The Agg canvas directly: no pyplot, no global backend switch, works headless.
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(max(4.0, 1.3 * len(setups) + 1.5), 3.4), dpi=150)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    width = 0.8 / max(1, len(methods))
+    extra = iter(_EXTRA_COLORS * 4)
+    for i, m in enumerate(methods):
+        xs, means, stds = [], [], []
+        for j, s in enumerate(setups):
+            c = results[m].get(s)
+            if c is not None:
+                xs.append(j + (i - (len(methods) - 1) / 2) * width)
+                means.append(float(c["mean"]))
+                stds.append(float(c["std"]))
+        color = METHOD_COLORS.get(m) or next(extra)
+        ax.bar(xs, means, width=width * 0.95, yerr=stds, capsize=2.5, color=color, label=method_display_name(m),
+               error_kw={"elinewidth": 0.8, "ecolor": "#333333"})
+    ax.set_xticks(range(len(setups)))
+    ax.set_xticklabels([setup_display_name(s) for s in setups])
+    ax.set_ylabel("score")
+    ax.set_ylim(0.0, max(1.05, ax.get_ylim()[1]))
+    ax.set_title(title)
+    ax.spines[["top", "right"]].set_visible(False)
+    ax.legend(frameon=False, fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    fig.tight_layout()
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
+    os.close(fd)
+    try:
+        fig.savefig(tmp, format="png", bbox_inches="tight")
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if hasattr(x, "item") and callable(x.item):  # numpy scalars
+        return x.item()
+    return x
+
+
+def write_results(results: dict, out_dir: Path, title: str, task_key: str | None = None) -> str:
+    """Write ``results.json``, ``results.md`` and ``results.png`` into ``out_dir``; return the markdown.
+
+    Args:
+        results: ``{method: {setup: cell}}``, cells from :func:`~equibot.evaluation.stats.summarize`.
+            ``results.json`` holds exactly this nesting (each cell: ``mean``, ``std``,
+            ``success_rate``, ``n``, ``success_ci95``, ``mean_ci95``).
+        out_dir: created if needed; every file is written atomically.
+        title: the table heading and the figure title.
+        task_key: the task name, shown in the markdown and appended to the figure title.
+    """
+    _check(results)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    methods = order_methods(results)
+    setups = order_setups(s for row in results.values() for s in row)
+    atomic_write_text(out_dir / "results.json", json.dumps(_jsonable(results), indent=2) + "\n")
+    md = _markdown(results, methods, setups, title, task_key)
+    atomic_write_text(out_dir / "results.md", md)
+    _plot(results, methods, setups, f"{title} ({task_key})" if task_key else title, out_dir / "results.png")
+    return md

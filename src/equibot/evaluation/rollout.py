@@ -1,0 +1,439 @@
+"""Batched, parallel, reproducible policy rollouts: one episode per seed of a task's environment.
+
+Protocol of :func:`evaluate` (one call = one policy × one OOD setup × a list of seeds):
+
+* Episode ``i`` is ``env = task.make_env(scene=setup)`` reset with ``env.reset(seed=seeds[i])``, so
+  equal seeds give equal scenes (initial state *and* scene transform) for every method and run.
+* Environments live in worker processes (:class:`gymnasium.vector.AsyncVectorEnv`; a
+  :class:`~gymnasium.vector.SyncVectorEnv` in the main process when ``num_workers <= 1``). The
+  episodes are processed in chunks of at most ``chunk_size`` (50) environments; within a chunk the
+  environments are split evenly over ``num_workers`` worker processes, each worker stepping its
+  share (a small group of environments, :class:`_EnvGroup`) sequentially. Autoreset is disabled:
+  a finished environment is simply not stepped again.
+* The policy runs in the main process under ``torch.no_grad``, batched over the chunk's unfinished
+  episodes. Receding horizon as Diffusion Policy / EquiBot: keep the last ``Ho`` observations of
+  each episode (at the start the history is ``Ho`` copies of the first observation), predict a
+  chunk of ``Hp`` actions, execute its first ``Ha`` (an episode that finishes inside the chunk
+  stops there), observe, predict again.
+* Each observed cloud ``[N, 3]`` is subsampled once, when it arrives, to
+  ``policy.config.num_points`` points: without replacement when ``N`` is larger, with replacement
+  when smaller, unchanged when equal.
+* Reproducibility: every episode owns its random streams, derived from ``(sample_seed, seed)`` by
+  :class:`numpy.random.SeedSequence`: a numpy Generator for the point subsampling and a
+  ``torch.Generator`` for the diffusion noise (``x_T`` of every chunk and, for DDPM, the noise of
+  every denoising step, passed to ``predict_action_chunk`` as ``initial_noise`` / ``step_noise``).
+  An episode's result therefore does not depend on which other episodes share its batch, on the
+  chunking or on ``num_workers`` (up to the float rounding of batched kernels). A policy whose
+  ``predict_action_chunk`` takes only a ``generator`` gets one per chunk, seeded from
+  ``sample_seed`` and the chunk's first seed (deterministic for a fixed seed list).
+* An episode ends at ``terminated or truncated`` (the environment truncates at its horizon), or at
+  the latest after ``task.max_episode_steps`` steps. Its result is
+  ``{"seed", "score": final info[task.score_key], "success", "steps"}``. ``success`` is the final
+  ``info["success"]``; when the score is a best-over-the-episode value (``score_key ==
+  "max_score"``, Diffusion Policy's Push T convention) it is "``info["success"]`` was reached at
+  some step", which for Push T equals ``max_score >= 0.95``.
+* Videos: the first ``num_videos`` seeds are built with ``render_mode="rgb_array"``; their frames
+  (``env.render()`` after the reset and after every step) are written, inside the worker, to
+  ``video_dir/<setup>_seed<seed>_score<score:.2f>.gif`` (Pillow, 100 ms per frame, looping).
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+from collections import deque
+from functools import partial
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium import spaces
+
+from ..tasks import TaskSpec
+
+__all__ = ["evaluate", "write_gif", "episode_streams", "subsample_cloud", "MAX_ENVS_PER_CHUNK"]
+
+#: At most this many environments (episodes) run at once; the policy batch is at most this large.
+MAX_ENVS_PER_CHUNK = 50
+
+
+# --------------------------------------------------------------------------------------------
+# Per-episode randomness
+# --------------------------------------------------------------------------------------------
+
+
+def episode_streams(sample_seed: int, seed: int) -> tuple[np.random.Generator, torch.Generator]:
+    """The two random streams of one episode: (numpy Generator for point subsampling, torch Generator
+    for the diffusion noise), both derived from ``SeedSequence([sample_seed, seed])``."""
+    ss = np.random.SeedSequence([int(sample_seed), int(seed)])
+    np_ss, torch_ss = ss.spawn(2)
+    gen = torch.Generator().manual_seed(int(torch_ss.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1)))
+    return np.random.default_rng(np_ss), gen
+
+
+def subsample_cloud(pc: np.ndarray, num_points: int, rng: np.random.Generator) -> np.ndarray:
+    """``pc`` [N, 3] -> [num_points, 3]: without replacement if N > num_points, with replacement if
+    N < num_points, unchanged if equal."""
+    n = pc.shape[0]
+    if n == num_points:
+        return pc
+    if n == 0:
+        raise ValueError("cannot subsample an empty point cloud")
+    idx = rng.choice(n, size=num_points, replace=n < num_points)
+    return pc[idx]
+
+
+def write_gif(frames: Sequence[np.ndarray], path: Path, duration_ms: int = 100) -> Path:
+    """Write RGB uint8 frames [H, W, 3] as a looping animated GIF (Pillow)."""
+    from PIL import Image
+
+    if not frames:
+        raise ValueError(f"no frames to write to {path}")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    images = [Image.fromarray(np.asarray(f, dtype=np.uint8)) for f in frames]
+    tmp = path.with_name(f".{path.name}.tmp")
+    images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=duration_ms, loop=0)
+    tmp.replace(path)
+    return path
+
+
+# --------------------------------------------------------------------------------------------
+# A group of environments stepped by one worker
+# --------------------------------------------------------------------------------------------
+
+
+class _EnvGroup(gym.Env):
+    """``k`` slots of episodes, stepped sequentially in one process (the unit a vector env holds).
+
+    Slots beyond ``len(seeds)`` are padding (never stepped, reported done). Observation
+    ``{"pc": [k, N, 3], "state": [k, S]}`` (float32, the members' own observations stacked; a
+    finished member keeps its last observation); action ``[k, A]`` (rows of finished or padding
+    slots are ignored). The group itself never terminates; per-slot progress is in ``info``:
+    ``done`` [k] bool, ``score`` [k] float64 (``info[score_key]``), ``success`` [k] bool (see
+    :func:`evaluate`), ``steps`` [k] int64 and ``video`` [k] (path of the written GIF or "").
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(
+        self,
+        make_env: Callable[..., gym.Env],
+        setup: str,
+        seeds: Sequence[int],
+        render: Sequence[bool],
+        slots: int,
+        score_key: str,
+        max_steps: int,
+        video_dir: str | None,
+    ) -> None:
+        super().__init__()
+        if len(seeds) == 0 or len(seeds) > slots or len(render) != len(seeds):
+            raise ValueError("an environment group needs 1..slots seeds and one render flag per seed")
+        self.seeds = [int(s) for s in seeds]
+        self.render_flags = [bool(r) for r in render]
+        self.setup = setup
+        self.k = int(slots)
+        self.score_key = score_key
+        self.max_steps = int(max_steps)
+        self.video_dir = video_dir
+        self.envs = [
+            make_env(scene=setup, render_mode="rgb_array") if r else make_env(scene=setup) for r in self.render_flags
+        ]
+        space = self.envs[0].observation_space
+        if not isinstance(space, spaces.Dict) or not {"pc", "state"} <= set(space.spaces):
+            raise TypeError(f"the task's environment must observe a Dict with 'pc' and 'state', got {space}")
+        self._obs_keys = ("pc", "state")
+        self.observation_space = spaces.Dict(
+            {
+                key: spaces.Box(-np.inf, np.inf, shape=(self.k, *space[key].shape), dtype=np.float32)
+                for key in self._obs_keys
+            }
+        )
+        act = self.envs[0].action_space
+        if not isinstance(act, spaces.Box):
+            raise TypeError(f"the task's action space must be a Box, got {act}")
+        self.action_space = spaces.Box(-np.inf, np.inf, shape=(self.k, *act.shape), dtype=np.float64)
+        self._obs = {key: np.zeros(self.observation_space[key].shape, np.float32) for key in self._obs_keys}
+        self._reset_progress()
+
+    def _reset_progress(self) -> None:
+        n = len(self.envs)
+        self._done = np.ones(self.k, dtype=bool)
+        self._done[:n] = False
+        self._score = np.zeros(self.k, dtype=np.float64)
+        self._success = np.zeros(self.k, dtype=bool)
+        self._ever_success = np.zeros(self.k, dtype=bool)
+        self._steps = np.zeros(self.k, dtype=np.int64)
+        self._video = np.array([""] * self.k, dtype=object)
+        self._frames: list[list[np.ndarray]] = [[] for _ in range(n)]
+
+    def _record(self, i: int, obs: dict[str, Any], info: dict[str, Any]) -> None:
+        for key in self._obs_keys:
+            self._obs[key][i] = obs[key]
+        if self.score_key not in info:
+            raise KeyError(f"the environment's info has no {self.score_key!r} entry (the task's score_key); it has {sorted(info)}")
+        self._score[i] = float(info[self.score_key])
+        self._success[i] = bool(info.get("success", False))
+        self._ever_success[i] |= self._success[i]
+        if self.render_flags[i]:
+            self._frames[i].append(np.asarray(self.envs[i].render(), dtype=np.uint8))
+
+    def _info(self) -> dict[str, Any]:
+        success = self._ever_success if self.score_key == "max_score" else self._success
+        return {
+            "done": self._done.copy(),
+            "score": self._score.copy(),
+            "success": success.copy(),
+            "steps": self._steps.copy(),
+            "video": self._video.copy(),
+        }
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        self._reset_progress()
+        for i, env in enumerate(self.envs):
+            obs, info = env.reset(seed=self.seeds[i])
+            self._record(i, obs, info)
+        return {key: v.copy() for key, v in self._obs.items()}, self._info()
+
+    def step(self, action: np.ndarray):
+        action = np.asarray(action, dtype=np.float64)
+        for i, env in enumerate(self.envs):
+            if self._done[i]:
+                continue
+            obs, _, terminated, truncated, info = env.step(action[i])
+            self._steps[i] += 1
+            self._record(i, obs, info)
+            if terminated or truncated or self._steps[i] >= self.max_steps:
+                self._done[i] = True
+                self._finish(i)
+        return {key: v.copy() for key, v in self._obs.items()}, 0.0, False, False, self._info()
+
+    def _finish(self, i: int) -> None:
+        if self.render_flags[i] and self.video_dir is not None:
+            name = f"{self.setup}_seed{self.seeds[i]}_score{self._score[i]:.2f}.gif"
+            self._video[i] = str(write_gif(self._frames[i], Path(self.video_dir) / name))
+        self._frames[i] = []
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+
+# --------------------------------------------------------------------------------------------
+# The rollout loop
+# --------------------------------------------------------------------------------------------
+
+
+def _call_style(policy: Any) -> str:
+    """How to pass randomness to ``policy.predict_action_chunk``: "noise", "generator" or "none"."""
+    try:
+        params = inspect.signature(policy.predict_action_chunk).parameters
+    except (TypeError, ValueError):
+        return "none"
+    if "initial_noise" in params:
+        return "noise"
+    if "generator" in params or any(p.kind is p.VAR_KEYWORD for p in params.values()):
+        return "generator"
+    return "none"
+
+
+def _needs_step_noise(policy: Any) -> bool:
+    """True for DDPM samplers, which add fresh noise at every denoising step."""
+    from ..diffusion import DDPMScheduler
+
+    return isinstance(getattr(policy, "noise_scheduler", None), DDPMScheduler)
+
+
+def _policy_dtype_device(policy: Any) -> tuple[torch.dtype, torch.device]:
+    try:
+        p = next(policy.parameters())
+        return p.dtype, p.device
+    except (AttributeError, StopIteration, TypeError):
+        return torch.float32, torch.device("cpu")
+
+
+def evaluate(
+    policy: Any,
+    task: TaskSpec,
+    setup: str,
+    seeds: Sequence[int],
+    num_workers: int = 2,
+    video_dir: Path | None = None,
+    num_videos: int = 0,
+    sample_seed: int = 0,
+    progress: bool = True,
+    desc: str = "",
+    *,
+    chunk_size: int = MAX_ENVS_PER_CHUNK,
+) -> list[dict]:
+    """Roll ``policy`` out for one episode per seed of ``task.make_env(scene=setup)`` (see the module
+    docstring for the protocol).
+
+    Args:
+        policy: has ``config.obs_horizon`` (Ho), ``config.pred_horizon`` (Hp),
+            ``config.action_horizon`` (Ha), ``config.num_points`` and
+            ``predict_action_chunk(obs) -> [B, Hp, A]`` with ``obs = {"pc": [B, Ho, num_points, 3],
+            "state": [B, Ho, S]}`` (float32 tensors, world frame, oldest frame first). It may accept
+            ``initial_noise`` [B, Hp, A] (and ``step_noise`` [K, B, Hp, A] for DDPM) or a
+            ``generator``.
+        task: the task (``make_env``, ``score_key``, ``max_episode_steps``).
+        setup: the OOD setup name passed as ``scene`` (e.g. ``"original"``, ``"RSP"``).
+        seeds: one episode per seed (``env.reset(seed=seed)``).
+        num_workers: environment worker processes (``<= 1``: all environments in this process).
+        video_dir / num_videos: GIFs of the first ``num_videos`` seeds are written to ``video_dir``.
+        sample_seed: seeds the per-episode random streams (point subsampling, diffusion noise).
+        progress / desc: a tqdm bar over finished episodes.
+        chunk_size: at most this many episodes run at once.
+
+    Returns:
+        One dict per seed, in the order of ``seeds``: ``{"seed": int, "score": float,
+        "success": bool, "steps": int}`` (plus ``"video": path`` for recorded episodes).
+    """
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        return []
+    if len(set(seeds)) != len(seeds):
+        raise ValueError("seeds must be distinct (one episode per seed)")
+    num_videos = max(0, min(int(num_videos), len(seeds)))
+    if num_videos and video_dir is None:
+        raise ValueError("num_videos > 0 needs a video_dir to write the GIFs to")
+    if chunk_size < 1:
+        raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+    if video_dir is not None:
+        Path(video_dir).mkdir(parents=True, exist_ok=True)
+
+    from tqdm.auto import tqdm
+
+    results: dict[int, dict] = {}
+    was_training = getattr(policy, "training", None)
+    if hasattr(policy, "eval"):
+        policy.eval()
+    bar = tqdm(total=len(seeds), desc=desc or f"eval {setup}", disable=not progress, leave=False, dynamic_ncols=True)
+    try:
+        for start in range(0, len(seeds), chunk_size):
+            chunk = seeds[start : start + chunk_size]
+            render = [start + i < num_videos for i in range(len(chunk))]
+            for res in _run_chunk(policy, task, setup, chunk, render, num_workers, video_dir, sample_seed, bar):
+                results[res["seed"]] = res
+    finally:
+        bar.close()
+        if was_training and hasattr(policy, "train"):
+            policy.train()
+    return [results[s] for s in seeds]
+
+
+@torch.no_grad()
+def _run_chunk(
+    policy: Any,
+    task: TaskSpec,
+    setup: str,
+    seeds: list[int],
+    render: list[bool],
+    num_workers: int,
+    video_dir: Path | None,
+    sample_seed: int,
+    bar: Any,
+) -> list[dict]:
+    cfg = policy.config
+    ho, hp, ha, num_points = int(cfg.obs_horizon), int(cfg.pred_horizon), int(cfg.action_horizon), int(cfg.num_points)
+    n = len(seeds)
+    workers = max(1, min(int(num_workers), n))
+    k = math.ceil(n / workers)
+    workers = math.ceil(n / k)  # no empty group
+    fns = [
+        partial(
+            _EnvGroup,
+            task.make_env,
+            setup,
+            seeds[g * k : (g + 1) * k],
+            render[g * k : (g + 1) * k],
+            k,
+            task.score_key,
+            task.max_episode_steps,
+            None if video_dir is None else str(video_dir),
+        )
+        for g in range(workers)
+    ]
+    mode = gym.vector.AutoresetMode.DISABLED
+    if workers == 1:
+        vec = gym.vector.SyncVectorEnv(fns, autoreset_mode=mode)
+    else:
+        vec = gym.vector.AsyncVectorEnv(fns, shared_memory=True, autoreset_mode=mode)
+    try:
+        # slot s = g * k + j  <->  episode index s (slots >= n are padding)
+        obs, info = vec.reset()
+        flat = lambda a: np.asarray(a).reshape(workers * k, *np.asarray(a).shape[2:])  # noqa: E731
+        done = flat(info["done"]).copy()
+        streams = [episode_streams(sample_seed, s) for s in seeds]
+        pcs, states = flat(obs["pc"]), flat(obs["state"])
+        hist = []
+        for i in range(n):
+            frame = (subsample_cloud(pcs[i], num_points, streams[i][0]), states[i].copy())
+            hist.append(deque([frame] * ho, maxlen=ho))
+        style = _call_style(policy)
+        step_noise = style == "noise" and _needs_step_noise(policy)
+        dtype, device = _policy_dtype_device(policy)
+        chunk_gen = torch.Generator().manual_seed(int(np.random.SeedSequence([int(sample_seed), seeds[0], n]).generate_state(1)[0]))
+        act_dim = vec.single_action_space.shape[-1]
+        actions = np.zeros((workers * k, act_dim), dtype=np.float64)  # rows of finished/padding slots are ignored
+        reported: set[int] = set()
+        results: list[dict] = []
+
+        def collect(info: dict[str, Any]) -> None:
+            d = flat(info["done"])
+            score, success, steps, video = flat(info["score"]), flat(info["success"]), flat(info["steps"]), flat(info["video"])
+            for i in range(n):
+                if d[i] and i not in reported:
+                    reported.add(i)
+                    res = {"seed": seeds[i], "score": float(score[i]), "success": bool(success[i]), "steps": int(steps[i])}
+                    if video[i]:
+                        res["video"] = str(video[i])
+                    results.append(res)
+                    bar.update(1)
+            bar.set_postfix(steps=int(steps[:n].max()), refresh=False)
+
+        collect(info)
+        while not done[:n].all():
+            active = [i for i in range(n) if not done[i]]
+            window = {
+                "pc": torch.as_tensor(np.stack([np.stack([f[0] for f in hist[i]]) for i in active]), dtype=torch.float32),
+                "state": torch.as_tensor(np.stack([np.stack([f[1] for f in hist[i]]) for i in active]), dtype=torch.float32),
+            }
+            kwargs: dict[str, Any] = {}
+            if style == "noise":
+                noise = torch.stack([torch.randn((hp, act_dim), generator=streams[i][1], dtype=dtype) for i in active])
+                kwargs["initial_noise"] = noise.to(device)
+                if step_noise:
+                    policy.noise_scheduler.set_timesteps(policy.config.num_inference_steps)
+                    kk = len(policy.noise_scheduler.timesteps)
+                    z = torch.stack([torch.randn((kk, hp, act_dim), generator=streams[i][1], dtype=dtype) for i in active], 1)
+                    kwargs["step_noise"] = z.to(device)
+            elif style == "generator":
+                kwargs["generator"] = chunk_gen
+            pred = policy.predict_action_chunk(window, **kwargs)
+            pred = np.asarray(torch.as_tensor(pred).detach().cpu().double().numpy())
+            if pred.shape[:2] != (len(active), hp) or pred.shape[-1] != act_dim:
+                raise ValueError(
+                    f"predict_action_chunk returned shape {list(pred.shape)}, expected [{len(active)}, {hp}, {act_dim}] "
+                    "(batch, pred_horizon, the environment's action size)"
+                )
+            for j in range(min(ha, hp)):
+                for b, i in enumerate(active):
+                    actions[i] = pred[b, j]
+                obs, _, _, _, info = vec.step(actions.reshape(workers, k, act_dim))
+                new_done = flat(info["done"])
+                pcs, states = flat(obs["pc"]), flat(obs["state"])
+                for i in active:
+                    if not done[i]:
+                        hist[i].append((subsample_cloud(pcs[i], num_points, streams[i][0]), states[i].copy()))
+                done = new_done.copy()
+                collect(info)
+                if done[active].all():
+                    break
+        return results
+    finally:
+        vec.close()

@@ -1,0 +1,263 @@
+"""Evaluation: batched parallel rollouts, statistics, results files and the run protocol."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import re
+from types import SimpleNamespace
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from gymnasium import spaces
+from PIL import Image
+
+from equibot.envs.pusht import PushTEnv
+from equibot.evaluation.protocol import aggregate, evaluate_run
+from equibot.evaluation.report import write_results
+from equibot.evaluation.rollout import evaluate
+from equibot.evaluation.stats import summarize, wilson_interval
+from equibot.tasks import METHODS, build_policy, get_task
+
+HORIZON = 20
+
+
+def _short_env(scene=None, render_mode=None):
+    return PushTEnv(scene=scene, horizon=HORIZON, render_mode=render_mode)
+
+
+@pytest.fixture(scope="module")
+def task():
+    return dataclasses.replace(get_task("pusht"), make_env=_short_env, max_episode_steps=HORIZON)
+
+
+class DummyPolicy:
+    """Targets the current agent position plus 30 px of the given noise; checks its inputs' shapes."""
+
+    def __init__(self, num_points: int = 16, ho: int = 2, hp: int = 8, ha: int = 4):
+        self.config = SimpleNamespace(obs_horizon=ho, pred_horizon=hp, action_horizon=ha, num_points=num_points)
+        self.calls = 0
+
+    def predict_action_chunk(self, obs, initial_noise=None):
+        b = obs["pc"].shape[0]
+        c = self.config
+        assert obs["pc"].shape == (b, c.obs_horizon, c.num_points, 3) and obs["pc"].dtype == torch.float32
+        assert obs["state"].shape == (b, c.obs_horizon, 3)
+        assert initial_noise.shape == (b, c.pred_horizon, 3)
+        self.calls += 1
+        return obs["state"][:, -1:].repeat(1, c.pred_horizon, 1) + 30.0 * initial_noise
+
+
+@pytest.fixture(scope="module")
+def tiny_equibot(task):
+    torch.manual_seed(0)
+    return build_policy(task, METHODS["equibot"], down_dims=(16, 32), encoder_hidden_dim=8, encoder_latent_dim=8,
+                        num_inference_steps=2, pred_horizon=8, action_horizon=4)
+
+
+def _strip(results):
+    return [{k: v for k, v in r.items() if k != "video"} for r in results]
+
+
+# ------------------------------------------------------------------------------------- rollouts
+@pytest.mark.parametrize("setup", ["original", "RSP"])
+def test_evaluate_fields_determinism_and_workers(task, setup):
+    policy = DummyPolicy()
+    seeds = [7, 3]
+    r1 = evaluate(policy, task, setup, seeds, num_workers=1, progress=False)
+    r2 = evaluate(policy, task, setup, seeds, num_workers=2, progress=False)
+    r3 = evaluate(policy, task, setup, seeds, num_workers=2, progress=False)
+    assert r1 == r2 == r3
+    assert [r["seed"] for r in r1] == seeds
+    for r in r1:
+        assert set(r) == {"seed", "score", "success", "steps"}
+        assert isinstance(r["success"], bool) and isinstance(r["steps"], int)
+        assert 0.0 <= r["score"] <= 1.0 and 1 <= r["steps"] <= HORIZON
+        assert r["success"] == (r["score"] >= 0.95)
+    # the noise streams are per episode: a seed's result does not depend on its batch-mates
+    alone = evaluate(policy, task, setup, [3], num_workers=1, progress=False)
+    assert alone[0] == r1[1]
+
+
+def test_evaluate_score_is_max_score(task):
+    """Push T reports DP's best coverage over the episode; compare with a hand-run episode."""
+    policy = DummyPolicy(hp=4, ha=4)
+    (res,) = evaluate(policy, task, "original", [11], num_workers=1, progress=False)
+    env = _short_env()
+    obs, info = env.reset(seed=11)
+    best = info["score"]
+    from equibot.evaluation.rollout import episode_streams
+
+    _, gen = episode_streams(0, 11)
+    steps = 0
+    done = False
+    while not done:
+        noise = torch.randn((4, 3), generator=gen, dtype=torch.float32)
+        chunk = torch.as_tensor(obs["state"])[None].repeat(4, 1) + 30.0 * noise
+        for a in chunk.double().numpy():
+            obs, _, term, trunc, info = env.step(a)
+            steps += 1
+            best = max(best, info["score"])
+            if term or trunc:
+                done = True
+                break
+    assert res["steps"] == steps
+    assert res["score"] == pytest.approx(best, abs=1e-12) == pytest.approx(info["max_score"], abs=1e-12)
+
+
+def test_evaluate_tiny_equibot_reproducible(task, tiny_equibot):
+    seeds = [0, 1]
+    a = evaluate(tiny_equibot, task, "RSP", seeds, num_workers=2, progress=False)
+    b = evaluate(tiny_equibot, task, "RSP", seeds, num_workers=1, progress=False)
+    assert a == b
+    assert all(r["steps"] >= 1 for r in a)
+
+
+@pytest.mark.parametrize("num_points", [8, 24])
+def test_point_subsampling(task, num_points):
+    policy = DummyPolicy(num_points=num_points)  # shape assertion inside predict_action_chunk
+    res = evaluate(policy, task, "original", [5], num_workers=1, progress=False)
+    assert res[0]["steps"] == HORIZON and policy.calls == math.ceil(HORIZON / 4)
+
+
+def test_gif_written(task, tmp_path):
+    policy = DummyPolicy()
+    res = evaluate(policy, task, "RSP", [2, 4], num_workers=2, video_dir=tmp_path, num_videos=1, progress=False)
+    gifs = sorted(tmp_path.glob("*.gif"))
+    assert len(gifs) == 1
+    assert re.fullmatch(rf"RSP_seed2_score{res[0]['score']:.2f}\.gif", gifs[0].name)
+    assert res[0]["video"] == str(gifs[0]) and "video" not in res[1]
+    with Image.open(gifs[0]) as im:
+        assert im.is_animated and im.n_frames == res[0]["steps"] + 1  # the reset frame + one per step
+    assert _strip(res) == evaluate(policy, task, "RSP", [2, 4], num_workers=1, progress=False)
+    with pytest.raises(ValueError, match="video_dir"):
+        evaluate(policy, task, "RSP", [2], num_videos=1, progress=False)
+
+
+class _EarlyEnv(gym.Env):
+    """Succeeds at step 3 (score 1), then its score drops; counts the steps it is given."""
+
+    steps_taken = 0
+
+    def __init__(self, scene=None, render_mode=None):
+        self.observation_space = spaces.Dict({"pc": spaces.Box(-np.inf, np.inf, (16, 3), np.float32),
+                                              "state": spaces.Box(-np.inf, np.inf, (3,), np.float32)})
+        self.action_space = spaces.Box(-np.inf, np.inf, (3,), np.float64)
+
+    def _obs(self):
+        return {"pc": np.zeros((16, 3), np.float32), "state": np.zeros(3, np.float32)}
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return self._obs(), {"score": 0.0, "max_score": 0.0, "success": False}
+
+    def step(self, action):
+        type(self).steps_taken += 1
+        self.t += 1
+        s = 1.0 if self.t == 3 else 0.1
+        return self._obs(), 0.0, self.t == 3, False, {"score": s, "max_score": max(s, 0.1), "success": s >= 0.95}
+
+
+def test_finished_episodes_stop(task):
+    t = dataclasses.replace(task, make_env=_EarlyEnv, max_episode_steps=50)
+    _EarlyEnv.steps_taken = 0
+    res = evaluate(DummyPolicy(ha=8), t, "original", [0, 1, 2], num_workers=1, progress=False)
+    assert [r["steps"] for r in res] == [3, 3, 3]
+    assert all(r["success"] and r["score"] == 1.0 for r in res)
+    assert _EarlyEnv.steps_taken == 9  # no step after an episode ended
+
+
+# ------------------------------------------------------------------------------------- statistics
+def test_summarize_known_values():
+    scores = [1.0, 1.0, 0.96, 0.97, 0.99, 1.0, 0.95, 0.98, 0.2, 0.0]
+    eps = [{"score": s, "success": s >= 0.95} for s in scores]
+    out = summarize(eps)
+    assert out["n"] == 10
+    assert out["mean"] == pytest.approx(np.mean(scores))
+    assert out["std"] == pytest.approx(np.std(scores, ddof=0))  # population std
+    assert out["success_rate"] == pytest.approx(0.8)
+    # Wilson score interval for 8 / 10 at 95 %: (0.4902, 0.9433)
+    assert out["success_ci95"] == pytest.approx([0.49016, 0.94332], abs=2e-5)
+    half = 1.96 * np.std(scores) / math.sqrt(10)
+    assert out["mean_ci95"] == pytest.approx([np.mean(scores) - half, np.mean(scores) + half])
+    # closed forms at the edges: upper bound for 0 / n is z^2 / (n + z^2)
+    assert wilson_interval(0, 10) == pytest.approx((0.0, 1.96**2 / (10 + 1.96**2)))
+    assert wilson_interval(50, 100) == pytest.approx((0.40383, 0.59617), abs=2e-5)
+    with pytest.raises(ValueError):
+        summarize([])
+
+
+# ------------------------------------------------------------------------------------- report
+def _cells():
+    def cell(m, s, n):
+        eps = [{"score": min(1.0, max(0.0, m + s * z)), "success": m + s * z >= 0.95} for z in np.linspace(-1, 1, n)]
+        return summarize(eps)
+
+    return {
+        "dp": {"RSP": cell(0.2, 0.1, 6), "original": cell(0.8, 0.1, 6)},
+        "equibot": {"original": cell(0.85, 0.1, 6), "RSP": cell(0.8, 0.15, 6), "R": cell(0.8, 0.1, 6)},
+    }
+
+
+def test_write_results(tmp_path):
+    results = _cells()
+    md = write_results(results, tmp_path / "out", title="Push T OOD", task_key="pusht")
+    out = tmp_path / "out"
+    assert sorted(p.name for p in out.iterdir()) == ["results.json", "results.md", "results.png"]
+    data = json.loads((out / "results.json").read_text())
+    assert set(data) == {"dp", "equibot"} and set(data["equibot"]) == {"original", "R", "RSP"}
+    for row in data.values():
+        for c in row.values():
+            assert {"mean", "std", "success_rate", "n", "success_ci95", "mean_ci95"} <= set(c)
+            assert isinstance(c["n"], int) and len(c["success_ci95"]) == 2 and len(c["mean_ci95"]) == 2
+    assert data["dp"]["RSP"]["mean"] == pytest.approx(results["dp"]["RSP"]["mean"])
+    assert md == (out / "results.md").read_text()
+    header = next(line for line in md.splitlines() if line.startswith("| Method"))
+    assert header == "| Method | Original | R | R+S+P |"
+    rows = [line for line in md.splitlines() if line.startswith("| EquiBot") or line.startswith("| DP")]
+    assert rows[0].startswith("| EquiBot") and rows[1].startswith("| DP |")
+    assert "—" in rows[1]  # dp has no R cell
+    c = results["equibot"]["original"]
+    assert f"{c['mean']:.3f} ± {c['std']:.3f} ({100 * c['success_rate']:.0f} %)" in rows[0]
+    assert "n = 6" in md
+    with Image.open(out / "results.png") as im:
+        assert im.format == "PNG" and im.size[0] > 100
+    with pytest.raises(ValueError, match="summarize"):
+        write_results({"dp": {"original": {"mean": 1.0}}}, tmp_path / "bad", title="x")
+
+
+# ------------------------------------------------------------------------------------- protocol
+def test_evaluate_run_and_aggregate(task, tiny_equibot, tmp_path):
+    run = tmp_path / "equibot_s0"
+    for step in (10, 20, 30):
+        tiny_equibot.save_pretrained(run / "checkpoints" / f"step_{step:07d}")
+    out = evaluate_run(run, task, ["original", "RSP"], episodes=2, num_checkpoints=2, seed_base=500,
+                       num_workers=2, num_videos=1, progress=False)
+    assert set(out) == {"original", "RSP"}
+    for setup, eps in out.items():
+        assert [(e["checkpoint"], e["seed"]) for e in eps] == [
+            ("step_0000020", 500), ("step_0000020", 501), ("step_0000030", 500), ("step_0000030", 501)]
+        stored = json.loads((run / "eval" / f"{setup}.json").read_text())
+        assert stored["seeds"] == [500, 501] and stored["episodes"] == eps
+    assert len(list((run / "eval" / "videos").glob("*.gif"))) == 2  # one per setup, newest checkpoint
+    agg = aggregate({"equibot": [run]}, ["original", "RSP"])
+    assert agg["equibot"]["RSP"]["n"] == 4
+    assert agg["equibot"]["original"] == summarize(out["original"])
+
+
+def test_aggregate_missing_file(tmp_path):
+    run = tmp_path / "dp_s1"
+    run.mkdir()
+    with pytest.raises(FileNotFoundError) as e:
+        aggregate({"dp": [run]}, ["RSP"])
+    msg = str(e.value)
+    assert str(run / "eval" / "RSP.json") in msg and f"equibot eval --run {run}" in msg
+
+
+def test_evaluate_run_without_checkpoints(task, tmp_path):
+    with pytest.raises(FileNotFoundError, match="no checkpoints"):
+        evaluate_run(tmp_path, task, ["original"], episodes=1, progress=False)
