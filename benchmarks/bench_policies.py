@@ -53,6 +53,7 @@ def _inputs(policy, batch: int):
 def _autocast(dtype: str):
     import torch
 
+    # "bf16": autocast (weights stay fp32); "bf16-weights": the whole policy cast to bfloat16
     return torch.autocast("cpu", dtype=torch.bfloat16) if dtype == "bf16" else contextlib.nullcontext()
 
 
@@ -69,6 +70,10 @@ def run_job(job: dict) -> dict:
         steps = 8 if job["kind"] == "ddim8" else 100
         overrides = {"noise_scheduler": "ddim" if steps == 8 else "ddpm", "num_inference_steps": steps}
     policy = _policy(job["policy"], job["config"], **overrides)
+    if job["dtype"] == "bf16-weights":
+        if job["kind"] == "train":
+            raise ValueError("bf16-weights is an inference-only setting")
+        policy = policy.to(torch.bfloat16)
     out: dict = {"params": sum(p.numel() for p in policy.parameters())}
     times = []
     if job["kind"] == "train":
@@ -144,7 +149,8 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3, help="timed runs per measurement (median reported)")
     ap.add_argument("--policies", nargs="+", default=["equibot", "dp"], choices=["equibot", "dp"])
     ap.add_argument("--configs", nargs="+", default=["reference", "cpu"], choices=list(CONFIGS))
-    ap.add_argument("--dtypes", nargs="+", default=["fp32", "bf16"], choices=["fp32", "bf16"])
+    ap.add_argument("--dtypes", nargs="+", default=["fp32", "bf16"], choices=["fp32", "bf16", "bf16-weights"],
+                    help="bf16 = autocast; bf16-weights = policy cast to bfloat16 (inference kinds only)")
     ap.add_argument("--kinds", nargs="+", default=["train32", "train8", "ddim8", "ddpm100"],
                     choices=["train32", "train8", "ddim8", "ddpm100"])
     ap.add_argument("--out", help="also write the markdown table to this file")
@@ -160,6 +166,8 @@ def main() -> None:
             for dtype in args.dtypes:
                 cells = {}
                 for kind in args.kinds:
+                    if dtype == "bf16-weights" and kind.startswith("train"):
+                        continue
                     job = {"policy": policy, "config": config, "dtype": dtype, "threads": args.threads,
                            "repeats": args.repeats, "flops": dtype == "fp32" and kind in ("train32", "ddim8")}
                     if kind.startswith("train"):

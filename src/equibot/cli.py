@@ -102,7 +102,7 @@ def train_run(task_name: str, method_name: str, data: Path, run_dir: Path, seed:
     """Train one task x method run into ``run_dir`` (see :mod:`equibot.training` for its layout)."""
     from .data.augment import AugmentationConfig, AugmentedWindows
     from .data.windows import WindowDataset
-    from .policies.base import atomic_write_bytes
+    from .io import atomic_write_bytes
     from .tasks import build_policy, get_method, get_task
     from .training import TrainConfig, Trainer
 

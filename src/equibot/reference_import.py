@@ -96,6 +96,7 @@ import numpy as np
 import torch
 
 from .data.normalize import Normalizer
+from .io import describe_weight_mismatch
 from .layouts import eef_state_layout, eef_velocity_action_layout
 from .nn.vec_unet1d import VecConditionalResidualBlock1D
 from .policies.base import DiffusionPolicyBase
@@ -424,18 +425,9 @@ def _conditioning_weight_keys(policy: EquiBotPolicy) -> list[str]:
 def _map_weights(policy: DiffusionPolicyBase, ckpt: dict[str, Any], path: Path) -> tuple[dict[str, torch.Tensor], list[str]]:
     ema = _ema_state(ckpt)
     own = policy.state_dict()
-    missing = sorted(set(own) - set(ema))
-    unexpected = sorted(set(ema) - set(own))
-    shapes = [f"{k}: {tuple(ema[k].shape)} vs ours {tuple(own[k].shape)}" for k in own if k in ema and ema[k].shape != own[k].shape]
-    if missing or unexpected or shapes:
-        parts = []
-        if missing:
-            parts.append(f"{len(missing)} tensors missing (e.g. {missing[:3]})")
-        if unexpected:
-            parts.append(f"{len(unexpected)} tensors not mapped (e.g. {unexpected[:3]})")
-        if shapes:
-            parts.append(f"shape mismatches ({'; '.join(shapes[:3])})")
-        raise ValueError(f"{path}: the EMA weights do not fit the inferred {policy.policy_type} architecture: {', '.join(parts)}")
+    problem = describe_weight_mismatch(own, ema)
+    if problem:
+        raise ValueError(f"{path}: the EMA weights do not fit the inferred {policy.policy_type} architecture: {problem}")
     state = {k: ema[k].detach().to(dtype=own[k].dtype) for k in own}
     permuted: list[str] = []
     if isinstance(policy, EquiBotPolicy):

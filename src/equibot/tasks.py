@@ -127,7 +127,7 @@ def _pusht() -> TaskSpec:
         return PushTEnv(scene=scene, horizon=300, render_mode=render_mode)
 
     # The paper uses 2 encoder layers for Push T (its cloud has 16 points: the block's and the goal's corners).
-    common = dict(encoder_layers=2, down_dims=(64, 128, 256), noise_scheduler="ddim", num_inference_steps=16)
+    common = dict(encoder_layers=2, down_dims=(32, 64, 128), noise_scheduler="ddim", num_inference_steps=8)
     return TaskSpec(
         name="pusht",
         make_env=make_env,

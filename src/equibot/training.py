@@ -44,13 +44,8 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from .policies.base import (
-    DiffusionPolicyBase,
-    atomic_save_safetensors,
-    atomic_write_bytes,
-    load_policy,
-    load_safetensors,
-)
+from .io import atomic_save_safetensors, atomic_write_bytes, load_safetensors
+from .policies.base import DiffusionPolicyBase, load_policy
 
 
 @dataclass

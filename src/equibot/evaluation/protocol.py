@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Sequence
 
 from ..tasks import TaskSpec
-from .report import atomic_write_text
+from ..io import atomic_write_text
 from .rollout import evaluate
 from .stats import summarize
 

@@ -14,13 +14,14 @@ import tempfile
 from pathlib import Path
 from typing import Any, Iterable
 
+from ..io import atomic_write_text
+
 __all__ = [
     "write_results",
     "method_display_name",
     "setup_display_name",
     "order_setups",
     "order_methods",
-    "atomic_write_text",
     "METHOD_NAMES",
     "SETUP_NAMES",
     "METHOD_COLORS",
@@ -66,23 +67,6 @@ def order_setups(setups: Iterable[str]) -> list[str]:
 def order_methods(methods: Iterable[str]) -> list[str]:
     """equibot, dp, dp_aug first (those present), then the others in their given order."""
     return _ordered(methods, METHOD_ORDER)
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write ``text`` so that readers see the old or the new file, never a partial one (tmp + os.replace)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _check(results: dict) -> None:

@@ -17,69 +17,22 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from collections import deque
 from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
 import torch
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
 from torch import nn
 
 from ..diffusion import add_noise, make_scheduler, sample_chunk
+from ..io import CheckpointError, atomic_save_safetensors, atomic_write_bytes, describe_weight_mismatch, load_safetensors
 from .config import PolicyConfig
 
 CHECKPOINT_FORMAT = "equibot-policy"
 CHECKPOINT_VERSION = 1
 CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
-
-
-class CheckpointError(ValueError):
-    """A checkpoint directory is missing, truncated, corrupt, or does not match the policy."""
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write a file so that readers see either the old or the new content, never a partial one."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def atomic_save_safetensors(tensors: dict[str, torch.Tensor], path: Path, metadata: dict[str, str] | None = None) -> None:
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, tmp, metadata=metadata)
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def load_safetensors(path: Path, what: str = "weights") -> dict[str, torch.Tensor]:
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"{what} file {path} does not exist; the checkpoint is incomplete (was saving interrupted?)")
-    try:
-        return load_file(str(path), device="cpu")
-    except (SafetensorError, OSError, ValueError) as e:
-        raise CheckpointError(f"{what} file {path} is truncated or corrupt ({e}); re-save or re-download it") from e
 
 
 class DiffusionPolicyBase(nn.Module):
@@ -292,19 +245,9 @@ class DiffusionPolicyBase(nn.Module):
 
     def load_weights(self, state: dict[str, torch.Tensor], source: str = "state dict") -> None:
         """Load weights, with a clear error naming missing, unexpected or mis-shaped tensors."""
-        own = self.state_dict()
-        missing = sorted(set(own) - set(state))
-        unexpected = sorted(set(state) - set(own))
-        shapes = [f"{k}: {tuple(state[k].shape)} vs {tuple(own[k].shape)}" for k in own if k in state and state[k].shape != own[k].shape]
-        if missing or unexpected or shapes:
-            parts = []
-            if missing:
-                parts.append(f"missing {len(missing)} tensors (e.g. {missing[:3]})")
-            if unexpected:
-                parts.append(f"unexpected {len(unexpected)} tensors (e.g. {unexpected[:3]})")
-            if shapes:
-                parts.append(f"shape mismatches ({'; '.join(shapes[:3])})")
-            raise CheckpointError(f"weights in {source} do not match this policy's architecture: {', '.join(parts)}")
+        problem = describe_weight_mismatch(self.state_dict(), state)
+        if problem:
+            raise CheckpointError(f"weights in {source} do not match this policy's architecture: {problem}")
         self.load_state_dict(state)
 
 

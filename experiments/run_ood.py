@@ -1,0 +1,109 @@
+"""Reproduce the paper's OOD comparison (Fig. 4) for one task on this machine.
+
+Steps, each resumable (re-running the same command skips what is done and continues the rest):
+
+1. scripted demonstrations (``equibot demos``);
+2. training, one run per method x seed (``equibot train``), ``--jobs`` runs at a time, one thread each;
+3. evaluation of every run on every setup with the same fixed episode seeds (``equibot eval``);
+4. the report: ``results.json``, ``results.md`` and ``results.png`` in the output directory, plus
+   ``run_info.json`` with the command, machine, durations and date.
+
+Example (the committed Push T result)::
+
+    python experiments/run_ood.py --task pusht --out experiments/pusht --work runs/exp_pusht \
+        --demos 200 --steps 3000 --seeds 0 1 --episodes 50 --jobs 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from datetime import datetime, timezone
+from pathlib import Path
+
+
+def sh(cmd: list[str], log: Path) -> None:
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    with open(log, "a") as f:
+        f.write(f"$ {' '.join(cmd)}\n")
+        f.flush()
+        proc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=env)
+    if proc.returncode:
+        raise SystemExit(f"command failed ({proc.returncode}): {' '.join(cmd)}; see {log}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--task", default="pusht")
+    ap.add_argument("--out", required=True, help="where the results are written (committed)")
+    ap.add_argument("--work", required=True, help="where demos and runs go (not committed)")
+    ap.add_argument("--methods", nargs="+", default=["equibot", "dp", "dp_aug"])
+    ap.add_argument("--setups", nargs="+", default=["original", "R", "S", "P", "RSP"])
+    ap.add_argument("--demos", type=int, default=200)
+    ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    ap.add_argument("--episodes", type=int, default=50)
+    ap.add_argument("--checkpoints", type=int, default=1)
+    ap.add_argument("--jobs", type=int, default=2, help="training/evaluation processes at a time")
+    args = ap.parse_args()
+
+    out, work = Path(args.out), Path(args.work)
+    out.mkdir(parents=True, exist_ok=True)
+    work.mkdir(parents=True, exist_ok=True)
+    log = work / "log.txt"
+    info_path = out / "run_info.json"
+    info = json.loads(info_path.read_text()) if info_path.exists() else {}
+    info.update({
+        "command": "python " + " ".join(sys.argv),
+        "machine": f"{platform.machine()} {platform.processor()}, {os.cpu_count()} cores, Python {platform.python_version()}",
+        "date": datetime.now(timezone.utc).strftime("%Y-%m-%d"),
+        "settings": vars(args),
+    })
+    durations = info.setdefault("durations_s", {})
+    exe = [sys.executable, "-m", "equibot.cli"]
+
+    t0 = time.perf_counter()
+    data = work / f"{args.task}_demos.zarr"
+    sh(exe + ["demos", "--task", args.task, "--num", str(args.demos), "--out", str(data), "--workers", str(args.jobs)], log)
+    durations["demos"] = durations.get("demos", 0) + time.perf_counter() - t0
+
+    runs = {(m, s): work / f"{m}_s{s}" for m in args.methods for s in args.seeds}
+
+    def train(key):
+        m, s = key
+        run = runs[key]
+        t = time.perf_counter()
+        sh(exe + ["train", "--task", args.task, "--method", m, "--data", str(data), "--run", str(run), "--seed", str(s),
+                  "--steps", str(args.steps), "--resume"], log)
+        return key, time.perf_counter() - t
+
+    def evaluate(key):
+        run = runs[key]
+        todo = [st for st in args.setups if not (run / "eval" / f"{st}.json").exists()]
+        t = time.perf_counter()
+        if todo:
+            sh(exe + ["eval", "--run", str(run), "--setups", *todo, "--episodes", str(args.episodes),
+                      "--checkpoints", str(args.checkpoints), "--workers", "1", "--videos", "2"], log)
+        return key, time.perf_counter() - t
+
+    with ThreadPoolExecutor(args.jobs) as pool:
+        for key, dt in pool.map(train, runs):
+            durations[f"train_{key[0]}_s{key[1]}"] = durations.get(f"train_{key[0]}_s{key[1]}", 0) + dt
+        info_path.write_text(json.dumps(info, indent=2))
+        for key, dt in pool.map(evaluate, runs):
+            durations[f"eval_{key[0]}_s{key[1]}"] = durations.get(f"eval_{key[0]}_s{key[1]}", 0) + dt
+    sh(exe + ["report", "--runs", *map(str, runs.values()), "--out", str(out), "--setups", *args.setups,
+              "--title", f"{args.task}: {args.demos} demos, {args.steps} steps, seeds {args.seeds}, {args.episodes} episodes/setup"], log)
+    durations["total_this_invocation"] = time.perf_counter() - t0
+    info_path.write_text(json.dumps(info, indent=2))
+    print((out / "results.md").read_text())
+
+
+if __name__ == "__main__":
+    main()
