@@ -145,9 +145,15 @@ def cmd_eval(a: argparse.Namespace) -> None:
     from .evaluation.stats import summarize
     from .tasks import get_task
 
+    import dataclasses
+
     for run in a.run:
-        meta = json.loads((Path(run) / "run.json").read_text())
-        task = get_task(meta["task"])
+        meta_path = Path(run) / "run.json"
+        if not meta_path.is_file():
+            raise FileNotFoundError(f"{run} is not a training run (no run.json); train one with `equibot train`")
+        task = get_task(json.loads(meta_path.read_text())["task"])
+        if a.max_steps:
+            task = dataclasses.replace(task, max_episode_steps=a.max_steps)
         res = evaluate_run(Path(run), task, a.setups, a.episodes, a.checkpoints, num_workers=a.workers, num_videos=a.videos)
         for setup, eps in res.items():
             s = summarize(eps)
@@ -255,6 +261,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--checkpoints", type=int, default=1, help="evaluate the last K checkpoints (the paper: 5)")
     e.add_argument("--workers", type=int, default=2)
     e.add_argument("--videos", type=int, default=2, help="GIF rollouts to save per setup")
+    e.add_argument("--max-steps", type=int, default=None, help="cap episodes at this many steps (smoke tests)")
     e.set_defaults(func=cmd_eval)
 
     r = sub.add_parser("report", help="aggregate evaluated runs into results.json, a markdown table and a bar chart")
