@@ -649,6 +649,6 @@ def test_not_a_reference_checkpoint_gives_clear_errors(tmp_path, equibot_ckpt):
     # weights that do not fit the inferred architecture
     bad = dict(ckpt, ema_model={**ckpt["ema_model"], "noise_pred_net.extra.weight": torch.zeros(2)})
     torch.save(bad, tmp_path / "extra.pth")
-    with pytest.raises(ValueError, match=r"extra\.pth: the EMA weights do not fit .*not mapped"):
+    with pytest.raises(ValueError, match=r"extra\.pth: the EMA weights do not fit .*unexpected 1 tensors"):
         import_reference_checkpoint(tmp_path / "extra.pth", tmp_path / "out")
     assert not (tmp_path / "out").exists()
