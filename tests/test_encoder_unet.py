@@ -1,6 +1,5 @@
 """The SIM(3) encoder and the SO(3) U-Net honour their equivariance contracts (float64)."""
 
-import numpy as np
 import torch
 
 from conftest import rel_err, rotate_channels
