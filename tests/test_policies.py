@@ -181,3 +181,15 @@ def test_config_errors():
         EquiBotConfig.preset("tiny", pred_horizon=7)
     with pytest.raises(ValueError, match="no fields"):
         EquiBotConfig.preset("tiny", hidden=3)
+
+
+def test_precomputed_film_gives_the_same_chunk(monkeypatch):
+    cfg = EquiBotConfig.preset("tiny")
+    policy = EquiBotPolicy(cfg).double().eval()
+    batch = _batch(cfg)
+    obs = {k: v.double() for k, v in _obs(batch).items()}
+    noise = torch.randn(4, cfg.pred_horizon, cfg.action_layout.size, dtype=torch.float64)
+    fast = policy.predict_action_chunk(obs, initial_noise=noise, generator=torch.Generator().manual_seed(0))
+    monkeypatch.setattr(EquiBotPolicy, "MAX_PRECOMPUTED_FILM_ROWS", 0)
+    slow = policy.predict_action_chunk(obs, initial_noise=noise, generator=torch.Generator().manual_seed(0))
+    assert torch.allclose(fast, slow, rtol=1e-10, atol=1e-12)

@@ -159,7 +159,13 @@ class EquiBotPolicy(DiffusionPolicyBase):
         v = r.canonicalize(r.vectors(x), ctx["center"], ctx["scale"], inverse=True)
         return self.action_normalizer.unnormalize(r.assemble(v, r.scalars(x), x.shape[-1]))
 
+    # Precompute FiLM for all denoising steps only up to this many (steps x batch) rows, so that a
+    # large batch with DDPM-100 does not hold hundreds of MB of FiLM outputs at once.
+    MAX_PRECOMPUTED_FILM_ROWS = 4096
+
     def _prepare_sampling(self, ctx: dict[str, Any], timesteps: torch.Tensor) -> dict[str, Any]:
+        if len(timesteps) * ctx["cond"].shape[0] > self.MAX_PRECOMPUTED_FILM_ROWS:
+            return ctx
         films = self.noise_pred_net.precompute_film(timesteps, ctx["cond"], ctx["scalar_cond"])
         return {**ctx, "film": {int(t): f for t, f in zip(timesteps, films)}}
 
