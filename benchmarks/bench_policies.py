@@ -7,7 +7,7 @@ Measures, per policy x configuration x dtype:
 * peak resident memory of a process doing one of those jobs (each job runs in its own process),
 * counted FLOPs (matrix products and convolutions) of a training step and of one denoising step.
 
-Times are medians over ``--repeats`` runs after one warm-up run. Example (what produced
+Times are medians over ``--repeats`` runs after ``--warmup`` untimed runs. Example (what produced
 benchmarks/README.md)::
 
     python benchmarks/bench_policies.py --threads 1 --repeats 3 --out benchmarks/results-cpu.md
@@ -98,10 +98,10 @@ def run_job(job: dict) -> dict:
                 loss.backward()
             out["gflop"] = fc.get_total_flops() / 1e9
             opt.zero_grad(set_to_none=True)
-        for i in range(job["repeats"] + 1):
+        for i in range(job["repeats"] + job["warmup"]):
             t0 = time.perf_counter()
             step()
-            if i:
+            if i >= job["warmup"]:
                 times.append(time.perf_counter() - t0)
     else:
         policy.eval()
@@ -119,11 +119,11 @@ def run_job(job: dict) -> dict:
                 with FlopCounterMode(display=False) as fc:
                     policy._encode(obs["pc"], obs["state"])
                 out["gflop_encoder"] = fc.get_total_flops() / 1e9
-        for i in range(job["repeats"] + 1):
+        for i in range(job["repeats"] + job["warmup"]):
             t0 = time.perf_counter()
             with torch.no_grad(), _autocast(job["dtype"]):
                 policy.predict_action_chunk(obs, generator=torch.Generator().manual_seed(i))
-            if i:
+            if i >= job["warmup"]:
                 times.append(time.perf_counter() - t0)
     out["median_s"] = statistics.median(times)
     out["times_s"] = times
@@ -147,6 +147,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--threads", type=int, default=1, help="torch threads per process (default 1)")
     ap.add_argument("--repeats", type=int, default=3, help="timed runs per measurement (median reported)")
+    ap.add_argument("--warmup", type=int, default=2,
+                    help="untimed runs first (default 2: the first steps of a process pay for fresh memory pages)")
     ap.add_argument("--policies", nargs="+", default=["equibot", "dp"], choices=["equibot", "dp"])
     ap.add_argument("--configs", nargs="+", default=["reference", "cpu"], choices=list(CONFIGS))
     ap.add_argument("--dtypes", nargs="+", default=["fp32", "bf16"], choices=["fp32", "bf16", "bf16-weights"],
@@ -169,7 +171,7 @@ def main() -> None:
                     if dtype == "bf16-weights" and kind.startswith("train"):
                         continue
                     job = {"policy": policy, "config": config, "dtype": dtype, "threads": args.threads,
-                           "repeats": args.repeats, "flops": dtype == "fp32" and kind in ("train32", "ddim8")}
+                           "repeats": args.repeats, "warmup": args.warmup, "flops": dtype == "fp32" and kind in ("train32", "ddim8")}
                     if kind.startswith("train"):
                         job.update(kind="train", batch=int(kind[5:]))
                     else:
@@ -182,7 +184,7 @@ def main() -> None:
 
     lines = [
         f"Conditions: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
-        f"{args.threads} thread(s), random inputs, medians of {args.repeats} runs after a warm-up, {date.today()}.",
+        f"{args.threads} thread(s), random inputs, medians of {args.repeats} runs after {args.warmup} warm-up runs, {date.today()}.",
         "",
         "| config | policy | dtype | params | train step B=32 | train step B=8 | peak RSS (train B=32) | chunk DDIM-8 (B=1) | chunk DDPM-100 (B=1) | peak RSS (DDIM-8) | GFLOP train B=32 / denoise step / encoder |",
         "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---|",
