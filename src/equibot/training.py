@@ -116,7 +116,7 @@ class EMA:
 
 
 def _adamw(params, lr: float, weight_decay: float) -> torch.optim.AdamW:
-    """AdamW with the fused kernel where this torch build has one (about 4x faster on CPU)."""
+    """AdamW with the fused kernel where this torch build has one (much faster on CPU)."""
     params = list(params)
     try:
         return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay, fused=True)
