@@ -51,8 +51,10 @@ def generate_demos(task_name: str, num: int, out: Path, workers: int = 2, seed_s
     if out.exists():
         store = EpisodeStore.open(out, "a")
         if store.state_layout != task.state_layout or store.action_layout != task.action_layout:
+            store.close()
             raise ValueError(f"{out} holds episodes of another task (its layouts differ from {task_name}'s); choose another --out")
         if "episode_seed" not in store.extra_keys:
+            store.close()
             raise ValueError(f"{out} was not written by `equibot demos` (it records no episode seeds); choose another --out")
         done = store.num_episodes
         seeds_done = store.load(["episode_seed"])["episode_seed"] if done else np.zeros(0, dtype=np.int64)
