@@ -60,6 +60,7 @@ import numpy as np
 import pymunk
 from gymnasium import spaces
 
+from equibot.envs.actions import check_action
 from equibot.envs.ood import SceneRandomization, SceneTransform, get_setup
 from equibot.geometry import SIM3, Layout
 
@@ -505,24 +506,7 @@ class PushTEnv(gym.Env):
         return self._obs(), self._info()
 
     def _validate_action(self, action: Any) -> np.ndarray:
-        try:
-            a = np.asarray(action, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise ValueError(
-                f"action must be numeric, an array of shape (3,) (absolute target x, y, z in world units); got {action!r}"
-            ) from None
-        if a.shape != (3,):
-            raise ValueError(
-                f"action has shape {a.shape}, but Push T expects shape (3,): the absolute target position "
-                "(x, y, z) of the agent in world units (z is ignored)"
-            )
-        bad = ~np.isfinite(a)
-        if bad.any():
-            raise ValueError(
-                f"action {a.tolist()} has non-finite entries (NaN or inf) at index {np.flatnonzero(bad).tolist()}; "
-                "the environment state is unchanged"
-            )
-        return a
+        return check_action(action, 3, "the absolute target position (x, y, z) of the agent in world units (z is ignored)", "Push T")
 
     def step(self, action: Any):
         a = self._validate_action(action)

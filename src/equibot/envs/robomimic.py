@@ -65,6 +65,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from equibot.envs.actions import check_action
 from equibot.layouts import EEF_STATE, EEF_VELOCITY_ACTION
 
 __all__ = [
@@ -296,25 +297,11 @@ class RobomimicEnv(gym.Env):
         return self._obs(), self._info()
 
     def _validate_action(self, action: Any) -> np.ndarray:
-        try:
-            a = np.asarray(action, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise ValueError(
-                "action must be numeric, an array of shape (7,): (gripper in [0, 1], linear velocity [3] m/s, "
-                f"angular velocity [3] rad/s, world frame); got {action!r}"
-            ) from None
-        if a.shape != (7,):
-            raise ValueError(
-                f"action has shape {a.shape}, but Robomimic {self.task} expects shape (7,): (gripper in [0, 1] "
-                "(>= 0.5 closes), linear velocity vx, vy, vz in m/s, angular velocity wx, wy, wz in rad/s, world frame)"
-            )
-        bad = ~np.isfinite(a)
-        if bad.any():
-            raise ValueError(
-                f"action {a.tolist()} has non-finite entries (NaN or inf) at index {np.flatnonzero(bad).tolist()}; "
-                "the environment state is unchanged"
-            )
-        return a
+        return check_action(
+            action, 7,
+            "(gripper in [0, 1] (>= 0.5 closes), linear velocity vx, vy, vz in m/s, angular velocity wx, wy, wz in rad/s, world frame)",
+            f"Robomimic {self.task}",
+        )
 
     def to_robosuite_action(self, action: Any) -> np.ndarray:
         """The robosuite OSC_POSE + gripper action [7] for a (validated) world-frame velocity action."""
