@@ -1,4 +1,10 @@
-"""A scripted demonstrator for robomimic Can (:class:`~equibot.envs.robomimic.RobomimicEnv`).
+"""Scripted demonstrators for robomimic Can and Square (:class:`~equibot.envs.robomimic.RobomimicEnv`).
+
+Square: see :class:`SquareExpert` (same control law; the gripper yaw is aligned with the nut's
+handle for the grasp and turned so that the nut is square to the peg for the placement).
+EXPERIMENTAL, not yet reliable: 6/10 successes on seeds 100-109 (~17 s per demonstration with 512
+points; failures run to the 400-step horizon, the nut typically left resting on top of the peg
+or dragged off it when the fingers open). Can is the tested demonstrator.
 
 The expert uses privileged simulator state: the can's position (``Can_main`` body) and its target
 placement in the goal bin (robosuite's ``PickPlaceCan.target_bin_placements[object_id]``, the
@@ -39,7 +45,7 @@ import numpy as np
 
 from equibot.envs.robomimic import CONTROL_DT, RobomimicEnv
 
-__all__ = ["CanExpert", "generate_episode"]
+__all__ = ["CanExpert", "SquareExpert", "generate_episode"]
 
 
 def _rotvec(r: np.ndarray) -> np.ndarray:
@@ -200,13 +206,141 @@ class CanExpert:
         return np.r_[self.grip, v, w].astype(np.float64)
 
 
+def _yaw(m: np.ndarray) -> float:
+    return float(np.arctan2(m[1, 0], m[0, 0]))
+
+
+def _wrap(a: float, period: float = 2 * np.pi) -> float:
+    return (a + period / 2) % period - period / 2
+
+
+def _rz(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+class SquareExpert:
+    """Phase-machine expert for Square (square nut onto the square peg ``peg1``), privileged poses.
+
+    Phases: hover above the nut's handle with the gripper yaw aligned to the nut's (mod 180°),
+    descend, close, lift, carry so that the *nut centre* is above the peg while turning the gripper
+    so that the nut's yaw is 0 mod 90° (the peg is axis-aligned), lower until the nut is around the
+    peg (or stalls on it), open (until the fingers are open), retreat upwards. The same PI law on
+    the measured grip-site position as :class:`CanExpert`; the angular velocity is a proportional law
+    on the rotation to the target orientation (the initial pointing-down orientation turned about
+    world z), clipped to the OSC's 10 rad/s. Waypoint heights, gains and speeds are randomised.
+    """
+
+    PHASES = ("hover", "descend", "close", "lift", "carry", "lower", "release", "retreat")
+
+    def __init__(self, env: RobomimicEnv, seed: int | None = None):
+        if env.task != "square":
+            raise ValueError(f"SquareExpert needs a task='square' env, got {env.task!r}")
+        self.env = env
+        self.rng = np.random.default_rng(seed)
+        r = self.rng
+        self.kp = r.uniform(10.0, 14.0)
+        self.ki = r.uniform(12.0, 18.0)
+        self.kr = r.uniform(7.0, 9.0)
+        self.v_fast = r.uniform(0.8, 1.0)
+        self.v_slow = r.uniform(0.3, 0.4)
+        self.hover_h = r.uniform(0.08, 0.12)
+        self.carry_z = r.uniform(1.03, 1.08)
+        self.close_steps = int(r.integers(7, 10))
+        self.phase = 0
+        self.ps = 0
+        self.integral = np.zeros(3)
+        self.goal: np.ndarray | None = None
+        self.grip = 0.0
+        self.hist: list[np.ndarray] = []
+        sim = env.suite_env.sim
+        self._nut = sim.model.body_name2id("SquareNut_main")
+        self._handle = sim.model.site_name2id("SquareNut_handle_site")
+        self._peg = env.suite_env.peg1_body_id
+        self.rot0 = np.array(sim.data.site_xmat[env._eef_site], dtype=np.float64).reshape(3, 3)
+        self.psi0 = _yaw(self.rot0)
+
+    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        env, sim = self.env, self.env.suite_env.sim
+        state = np.asarray(obs["state"], dtype=np.float64)
+        p = state[:3]
+        self.hist.append(p.copy())
+        rot = np.array(sim.data.site_xmat[env._eef_site], dtype=np.float64).reshape(3, 3)
+        psi = _yaw(rot)
+        nut = np.array(sim.data.body_xpos[self._nut], dtype=np.float64)
+        nut_yaw = _yaw(np.array(sim.data.body_xmat[self._nut]).reshape(3, 3))
+        handle = np.array(sim.data.site_xpos[self._handle], dtype=np.float64)
+        peg = np.array(sim.data.body_xpos[self._peg], dtype=np.float64)
+        while True:
+            name = self.PHASES[self.phase]
+            stalled = self.ps >= 6 and float(np.linalg.norm(p - self.hist[-4])) < 0.002
+            if name in ("hover", "descend", "close"):
+                psi_t = psi + _wrap(nut_yaw - psi, np.pi)  # fingers across the handle
+            else:
+                psi_t = psi + _wrap(-nut_yaw, np.pi / 2)  # nut square to the peg
+            if name == "hover":
+                self.goal = np.r_[handle[:2], handle[2] + self.hover_h]
+            elif name == "descend":
+                self.goal = np.r_[handle[:2], handle[2] - 0.005]
+            elif name == "lift" and self.goal is None:
+                self.goal = np.r_[p[:2], self.carry_z]
+            elif name == "carry":
+                self.goal = np.r_[p[:2] + peg[:2] - nut[:2], self.carry_z]
+            elif name == "lower":
+                self.goal = np.r_[p[:2] + peg[:2] - nut[:2], p[2] - (nut[2] - 0.86)]
+            elif name == "retreat" and self.goal is None:
+                self.goal = np.r_[p[:2], 1.0]
+            elif self.goal is None:
+                self.goal = p.copy()
+            err = self.goal - p
+            dist = float(np.linalg.norm(err))
+            exy = float(np.linalg.norm(err[:2]))
+            ang = abs(_wrap(psi_t - psi))
+            done = {
+                "hover": dist < 0.02 and exy < 0.006 and ang < 0.05,
+                "descend": dist < 0.006 or stalled,
+                "close": self.ps >= self.close_steps,
+                "lift": dist < 0.03,
+                "carry": exy < 0.006 and ang < 0.03,
+                "lower": nut[2] < 0.88 or (stalled and self.ps > 10) or self.ps > 60,
+                "release": state[12] > 0.95 or self.ps >= 20,
+                "retreat": False,
+            }[name]
+            if not done:
+                break
+            self.phase += 1
+            self.ps = 0
+            self.integral[:] = 0.0
+            self.goal = None
+            self.hist = self.hist[-1:]
+        if name == "close":
+            self.grip = 1.0
+        elif name == "release":
+            self.grip = 0.0
+        self.integral = np.clip(self.integral + err * CONTROL_DT, -0.01, 0.01)
+        v = self.kp * err + self.ki * self.integral
+        if name == "lower":
+            vmax = 0.25
+        elif (name == "descend" and dist < 0.05) or (name == "carry" and exy < 0.03):
+            vmax = self.v_slow
+        else:
+            vmax = self.v_fast
+        n = float(np.linalg.norm(v))
+        if n > vmax:
+            v *= vmax / n
+        target = _rz(psi_t - self.psi0) @ self.rot0
+        w = np.clip(self.kr * _rotvec(target @ rot.T), -10.0, 10.0)
+        self.ps += 1
+        return np.r_[self.grip, v, w].astype(np.float64)
+
+
 def generate_episode(
     task: str = "can",
     seed: int = 0,
     num_points: int = 256,
     max_steps: int = 400,
 ) -> dict[str, Any]:
-    """Roll out the scripted expert for one episode of robomimic ``task`` (only ``"can"`` so far).
+    """Roll out the scripted expert for one episode of robomimic ``task`` (``"can"`` or ``"square"``).
 
     Returns a dict with ``pc`` float32 [T, num_points, 3], ``state`` float32 [T, 13] (observations
     before each action), ``action`` float32 [T, 7] (gripper, world-frame linear and angular
@@ -214,13 +348,14 @@ def generate_episode(
     ``n_steps`` and ``seconds`` (wall time). The env is seeded with ``seed``, the expert with
     ``seed + 1``. The episode ends on success or after ``max_steps`` steps.
     """
-    if task != "can":
-        raise NotImplementedError(f"only the 'can' demonstrator exists so far, got task={task!r}")
+    experts = {"can": CanExpert, "square": SquareExpert}
+    if task not in experts:
+        raise ValueError(f"task must be one of {sorted(experts)}, got {task!r}")
     t0 = time.perf_counter()
     env = RobomimicEnv(task, num_points=num_points, horizon=max_steps)
     try:
         obs, info = env.reset(seed=seed)
-        expert = CanExpert(env, seed=seed + 1)
+        expert = experts[task](env, seed=seed + 1)
         pcs, states, actions = [], [], []
         terminated = truncated = False
         while not (terminated or truncated):
