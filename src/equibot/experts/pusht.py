@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from equibot.envs.ood import SceneRandomization
+from equibot.experts.recording import record_episode
 from equibot.envs.pusht import (
     PushTEnv,
     PushTGeometry,
@@ -363,23 +364,7 @@ def generate_episode(
     env = PushTEnv(scene=scene, horizon=max_steps)
     obs, info = env.reset(seed=seed)
     expert = PushTExpert(env, seed=seed + 1, **(expert_kwargs or {}))
-    pcs, states, actions = [], [], []
-    terminated = truncated = False
-    while not (terminated or truncated):
-        action = expert.act(obs)
-        pcs.append(obs["pc"])
-        states.append(obs["state"])
-        actions.append(action.astype(np.float32))
-        obs, _, terminated, truncated, info = env.step(action)
-    env.close()
-    return {
-        "pc": np.stack(pcs).astype(np.float32),
-        "state": np.stack(states).astype(np.float32),
-        "action": np.stack(actions).astype(np.float32),
-        "success": bool(info["success"]),
-        "score": float(info["score"]),
-        "max_score": float(info["max_score"]),
-        "seed": int(seed),
-        "n_steps": len(actions),
-        "seconds": time.perf_counter() - t0,
-    }
+    try:
+        return record_episode(env, obs, expert.act, seed, t0)
+    finally:
+        env.close()

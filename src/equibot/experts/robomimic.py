@@ -44,6 +44,7 @@ from typing import Any
 import numpy as np
 
 from equibot.envs.robomimic import CONTROL_DT, RobomimicEnv
+from equibot.experts.recording import record_episode
 
 __all__ = ["CanExpert", "SquareExpert", "generate_episode"]
 
@@ -356,23 +357,6 @@ def generate_episode(
     try:
         obs, info = env.reset(seed=seed)
         expert = experts[task](env, seed=seed + 1)
-        pcs, states, actions = [], [], []
-        terminated = truncated = False
-        while not (terminated or truncated):
-            action = expert.act(obs)
-            pcs.append(obs["pc"])
-            states.append(obs["state"])
-            actions.append(action.astype(np.float32))
-            obs, _, terminated, truncated, info = env.step(action)
+        return record_episode(env, obs, expert.act, seed, t0)
     finally:
         env.close()
-    return {
-        "pc": np.stack(pcs).astype(np.float32),
-        "state": np.stack(states).astype(np.float32),
-        "action": np.stack(actions).astype(np.float32),
-        "success": bool(info["success"]),
-        "score": float(info["score"]),
-        "seed": int(seed),
-        "n_steps": len(actions),
-        "seconds": time.perf_counter() - t0,
-    }
