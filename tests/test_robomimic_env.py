@@ -76,16 +76,37 @@ def test_state_layout(can_env):
     assert set(info) >= {"success", "score"} and info["score"] in (0.0, 1.0)
 
 
-def test_can_point_cloud_on_can(can_env):
+def _in_bin2(env, pc, margin=0.025):  # the walls stand a little outside bin_size
+    se = env.suite_env
+    lo = se.bin2_pos[:2] - se.bin_size[:2] / 2 - margin
+    hi = se.bin2_pos[:2] + se.bin_size[:2] / 2 + margin
+    return np.all((pc[:, :2] >= lo) & (pc[:, :2] <= hi), axis=1)
+
+
+def test_can_point_cloud_on_can_and_goal_bin(can_env):
     obs, _ = can_env.reset(seed=1)
-    pc = obs["pc"]
-    assert pc.ndim == 2 and pc.shape[1] == 3 and pc.dtype == np.float32 and len(pc) >= 30
+    pc = obs["pc"].astype(np.float64)
+    assert pc.ndim == 2 and pc.shape[1] == 3 and obs["pc"].dtype == np.float32 and len(pc) >= 300
     c = _body_pos(can_env, "Can_main")
-    radial = np.linalg.norm(pc[:, :2] - c[:2], axis=1)
-    assert radial.max() < 0.05  # the can's radius is ~3.3 cm
-    assert abs(float(np.median(pc[:, 2])) - c[2]) < 0.03
-    ext = pc.max(0) - pc.min(0)
-    assert 0.02 < ext[2] < 0.15 and ext[:2].max() < 0.09
+    on_can = (np.linalg.norm(pc[:, :2] - c[:2], axis=1) < 0.045) & (np.abs(pc[:, 2] - c[2]) < 0.07)
+    in_bin = _in_bin2(can_env, pc)
+    assert np.all(on_can | in_bin)  # nothing else: no robot, table or the other bin
+    assert on_can.sum() >= 30 and in_bin.sum() > on_can.sum()
+    can_pts = pc[on_can]
+    ext = can_pts.max(0) - can_pts.min(0)
+    assert 0.02 < ext[2] < 0.15 and ext[:2].max() < 0.09  # the can: r ~3.3 cm, h ~12 cm
+
+
+def test_fixed_size_cloud_splits_points_between_objects():
+    env = RobomimicEnv("can", num_points=256)
+    try:
+        obs, _ = env.reset(seed=1)
+        pc = obs["pc"].astype(np.float64)
+        c = _body_pos(env, "Can_main")
+        on_can = np.linalg.norm(pc[:, :2] - c[:2], axis=1) < 0.045
+        assert on_can.sum() == 128 and _in_bin2(env, pc[~on_can]).all()
+    finally:
+        env.close()
 
 
 def test_num_points_resampling():
@@ -130,3 +151,80 @@ def test_positive_z_velocity_raises_eef(can_env):
     assert obs["state"][2] > z0 + 0.005
     xy_drift = np.linalg.norm(obs["state"][:2] - can_env.reset(seed=0)[0]["state"][:2])
     assert xy_drift < 0.01
+
+
+# ------------------------------------------------------------------------------- OOD scenes
+from equibot.envs.ood import SceneTransform  # noqa: E402
+from equibot.geometry import SIM3  # noqa: E402
+
+
+def _transform(yaw=0.0, scale=1.0, offset=(0.0, 0.0, 0.0), env=None):
+    return SceneTransform(yaw=yaw, scale=np.full(3, scale), offset=np.asarray(offset, float), center=env.center)
+
+
+@pytest.mark.parametrize("kind", ["R", "P", "S_uniform"])
+def test_scene_transform_moves_observations_exactly(can_env, kind):
+    t = {"R": dict(yaw=1.1), "P": dict(offset=(0.4, -0.3, 0.0)), "S_uniform": dict(scale=1.6)}[kind]
+    T = _transform(env=can_env, **t)
+    g = T.as_sim3()
+    act = np.array([0.0, 0.15, -0.1, 0.05, 0.0, 0.2, 0.4])
+    obs0, _ = can_env.reset(seed=5)
+    step0 = can_env.step(act)[0]
+    obs1, _ = can_env.reset(seed=5, options={"scene_transform": T})
+    assert can_env.scene_transform is T
+    # the policy acts in the moved scene: the same motion, expressed there, is g . act
+    step1 = can_env.step(g.apply(ROBOMIMIC_ACTION_LAYOUT, act))[0]
+    for a, b in ((obs0, obs1), (step0, step1)):
+        np.testing.assert_allclose(b["pc"], g.apply_points(a["pc"].astype(np.float64)), atol=2e-5)
+        np.testing.assert_allclose(b["state"], g.apply(ROBOMIMIC_STATE_LAYOUT, a["state"].astype(np.float64)), atol=2e-5)
+
+
+def test_scene_transform_control_wrong_action_frame_differs(can_env):
+    """Control: sending the untransformed action into the rotated scene gives a different motion."""
+    T = _transform(env=can_env, yaw=1.1)
+    g = T.as_sim3()
+    act = np.array([0.0, 0.3, 0.0, 0.0, 0.0, 0.0, 0.0])
+    can_env.reset(seed=5)
+    step0 = can_env.step(act)[0]
+    can_env.reset(seed=5, options={"scene_transform": T})
+    step1 = can_env.step(act)[0]
+    err = np.abs(step1["state"][:3] - g.apply_points(step0["state"][:3].astype(np.float64))).max()
+    assert err > 1e-3
+
+
+def test_setups_share_the_simulated_scene():
+    envs = {name: RobomimicEnv("can", num_points=64, scene=name) for name in ("original", "R", "P", "RSP_uniform")}
+    try:
+        qpos, transforms = {}, {}
+        for name, env in envs.items():
+            env.reset(seed=11)
+            qpos[name] = env.suite_env.sim.data.qpos.copy()
+            transforms[name] = env.scene_transform
+        for name in envs:
+            np.testing.assert_array_equal(qpos[name], qpos["original"])
+        assert transforms["original"].is_identity
+        assert transforms["R"].yaw != 0 and np.all(transforms["R"].offset == 0) and np.all(transforms["R"].scale == 1)
+        assert transforms["P"].yaw == 0 and np.linalg.norm(transforms["P"].offset) > 0
+        rsp = transforms["RSP_uniform"]
+        assert rsp.yaw == transforms["R"].yaw and np.array_equal(rsp.offset, transforms["P"].offset)
+        assert rsp.is_similarity and 1.0 <= rsp.scale[0] <= 2.0
+    finally:
+        for env in envs.values():
+            env.close()
+
+
+@pytest.mark.parametrize("setup", ["S", "RSP"])
+def test_non_uniform_scale_is_refused_with_the_alternative(setup):
+    with pytest.raises(ValueError, match="S_uniform"):
+        RobomimicEnv("can", scene=setup)
+
+
+def test_rgb_render(can_env):
+    env = RobomimicEnv("can", num_points=32, render_mode="rgb_array")
+    try:
+        env.reset(seed=0)
+        frame = env.render()
+        assert frame.shape == (240, 320, 3) and frame.dtype == np.uint8 and frame.std() > 5
+    finally:
+        env.close()
+    assert can_env.render() is None  # no render_mode: nothing rendered

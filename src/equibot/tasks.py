@@ -143,3 +143,52 @@ def _pusht() -> TaskSpec:
         policy_overrides={"equibot": dict(common, knn=8), "dp": dict(common)},
         train_overrides=dict(batch_size=64, lr=1e-4, warmup_steps=200),
     )
+
+
+def _robomimic_task(name: str) -> TaskSpec:
+    """Robomimic Can / Square (needs the ``[robomimic]`` extra; robosuite is imported when an env is built)."""
+    import functools
+
+    from .envs.robomimic import ROBOMIMIC_ACTION_LAYOUT, ROBOMIMIC_STATE_LAYOUT, SCENE_SIZE, TASKS
+
+    spec = TASKS[name]
+    num_points = int(spec["paper_points"])  # 256 for Can, 512 for Square (the paper's supplementary)
+
+    def make_env(scene=None, render_mode=None):
+        from .envs.robomimic import RobomimicEnv
+
+        return RobomimicEnv(name, num_points=num_points, scene=scene, render_mode=render_mode)
+
+    def generate_episode(seed: int) -> dict:
+        from .experts.robomimic import generate_episode as expert_episode
+
+        return expert_episode(task=name, seed=seed, num_points=num_points, max_steps=int(spec["horizon"]))
+
+    # The CPU model preset with DDIM-8 sampling (the paper's real-robot setting; DDPM-100 costs 12x
+    # more per chunk and the evaluation runs 50 chunks per 400-step episode).
+    common = dict(noise_scheduler="ddim", num_inference_steps=8)
+    return TaskSpec(
+        name=name,
+        make_env=make_env,
+        generate_episode=functools.partial(generate_episode),
+        state_layout=ROBOMIMIC_STATE_LAYOUT,
+        action_layout=ROBOMIMIC_ACTION_LAYOUT,
+        num_points=num_points,
+        max_episode_steps=int(spec["horizon"]),
+        workspace_center=np.asarray(spec["center"], dtype=np.float64),
+        workspace_size=float(SCENE_SIZE),
+        action_padding="zero",  # velocities: after the episode's end the arm stands still
+        score_key="score",
+        policy_overrides={"equibot": dict(common), "dp": dict(common)},
+        train_overrides=dict(batch_size=32, lr=1e-4, warmup_steps=200),
+    )
+
+
+@register_task("can")
+def _can() -> TaskSpec:
+    return _robomimic_task("can")
+
+
+@register_task("square")
+def _square() -> TaskSpec:
+    return _robomimic_task("square")

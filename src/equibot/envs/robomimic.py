@@ -14,12 +14,18 @@ Observation ``{"pc": float32 [M, 3], "state": float32 [13]}``, everything in the
   the pixels whose geom belongs to a target body (or one of its descendants) are unprojected to
   world coordinates with the camera's intrinsics (``model.cam_fovy``, the vertical field of view,
   square pixels) and extrinsics (``data.cam_xpos``, ``data.cam_xmat``; a MuJoCo camera looks along
-  the -z axis of its frame with y up). Target bodies: ``Can_main`` for ``task="can"``;
-  ``SquareNut_main`` and the square peg ``peg1`` for ``task="square"``. With ``num_points=None``
-  all visible object points are returned (M varies; the policy subsamples: 256 for Can, 512 for
-  Square in the paper); with ``num_points=N`` the cloud is resampled to exactly N points with the
-  env RNG (without replacement when at least N points are visible, with replacement otherwise).
-  An empty cloud (object out of view or fully occluded) raises :class:`RuntimeError`.
+  the -z axis of its frame with y up). The target bodies come in groups, each group one object:
+  Can observes the can (``Can_main``) **and the goal bin** (``bin2``); Square observes the nut
+  (``SquareNut_main``) and the square peg (``peg1``). The goal bin is in Can's cloud for the
+  reason the goal is in Push T's: a policy that is equivariant to translation (EquiBot centres
+  every input on the cloud's centroid) cannot know where to carry a can whose destination it
+  does not see. With ``num_points=None`` all visible object pixels are returned (M varies); with
+  ``num_points=N`` the cloud has exactly N points, split evenly between the groups (the first
+  groups get the remainder), each group's share drawn with the env RNG from its visible pixels
+  (without replacement when it has enough, with replacement otherwise). The even split keeps the
+  small object dense: the can covers ~200 pixels at 240 x 320, the bin ~20x as many. Points
+  below the table top (``TASKS[task]["table_z"]``; the goal bin's legs) are dropped. An empty
+  group (object out of view or fully occluded) raises :class:`RuntimeError`.
 - ``state``: laid out by :data:`ROBOMIMIC_STATE_LAYOUT` (``equibot.layouts.EEF_STATE``): the
   end-effector (grip site) position, the x and z columns of its rotation matrix, the gravity
   direction (0, 0, -1), and the gripper opening in [0, 1] (the two finger joints' separation,
@@ -47,6 +53,21 @@ step (robosuite's default ``goal_update_mode``), so the achieved motion lags the
 Episodes are truncated after ``horizon`` steps (default 400 for both tasks, robomimic's rollout
 horizon for Can and Square at 20 Hz); ``terminated`` is set on success.
 
+OOD scenes (``scene=``, the shared setups of :mod:`equibot.envs.ood`). Moving the *whole* scene
+rigidly (table, bins, objects, robot base and camera together) by a yaw about the vertical axis
+and a translation changes nothing in the physics (gravity is vertical) and nothing in the
+rendered images; all it changes is the coordinates in which the observation is written. The env
+therefore simulates the canonical scene and reports the observation in the moved frame: with the
+episode's transform ``g`` (drawn at reset, :meth:`SceneRandomization.sample` with the scene
+centre :data:`TASKS` ``[task]["center"]`` and a 1 m position unit), ``pc -> g·pc``,
+``state -> g·state`` (through :data:`ROBOMIMIC_STATE_LAYOUT`) and each action is mapped back by
+``g⁻¹`` before it reaches the controller. R and P are thus exactly the physical setups. A uniform
+scale ``s`` (``S_uniform``, ``RSP_uniform``) is the whole scene, robot included, ``s`` times
+larger with unchanged dynamics, i.e. a change of length unit (linear velocities scale by ``s``,
+angular ones do not). Non-uniform scale (``S``, ``RSP``) has no such exact form: scaling the
+objects alone would need new models, and above 1.2x the can no longer fits the Panda's 8 cm
+gripper, so those setups are refused with an error that names the uniform variants.
+
 Reset determinism: ``reset(seed=s)`` seeds the env RNG (``self.np_random``, gymnasium's), draws a
 32-bit seed from it, and seeds numpy's *global* RNG with that seed just before calling robosuite's
 ``reset()`` (robosuite's ``UniformRandomSampler`` draws object placements from ``np.random``;
@@ -66,6 +87,7 @@ import numpy as np
 from gymnasium import spaces
 
 from equibot.envs.actions import check_action
+from equibot.envs.ood import SceneRandomization, SceneTransform, get_setup
 from equibot.layouts import EEF_STATE, EEF_VELOCITY_ACTION
 
 __all__ = [
@@ -84,14 +106,28 @@ ROBOMIMIC_ACTION_LAYOUT = EEF_VELOCITY_ACTION
 CONTROL_HZ = 20
 CONTROL_DT = 1.0 / CONTROL_HZ
 
-#: task -> (robosuite env name, target body names for the point cloud, default horizon, paper's N)
+#: Scene size used as the position unit of the OOD offset (metres): the "P" setup moves the scene by
+#: N(0, (0.5 m)^2) per horizontal axis, as the reference does on its 1 m scenes.
+SCENE_SIZE = 1.0
+
+#: task -> robosuite env name, the point-cloud body groups (one object each), the default horizon,
+#: the paper's number of points, and the scene centre (world, m) about which OOD yaw/scale act.
 TASKS: dict[str, dict[str, Any]] = {
-    "can": {"env_name": "PickPlaceCan", "bodies": ("Can_main",), "horizon": 400, "paper_points": 256},
+    "can": {
+        "env_name": "PickPlaceCan",
+        "bodies": (("Can_main",), ("bin2",)),
+        "horizon": 400,
+        "paper_points": 256,
+        "center": (0.1, 0.0, 0.8),  # between the two bins, on the table top
+        "table_z": 0.8,  # the bins' floor
+    },
     "square": {
         "env_name": "NutAssemblySquare",
-        "bodies": ("SquareNut_main", "peg1"),
+        "bodies": (("SquareNut_main",), ("peg1",)),
         "horizon": 400,
         "paper_points": 512,
+        "center": (0.0, 0.0, 0.82),  # the table centre
+        "table_z": 0.82,
     },
 }
 
@@ -120,7 +156,7 @@ def unproject_depth(depth: np.ndarray, fovy_deg: float, cam_pos: np.ndarray, cam
 class RobomimicEnv(gym.Env):
     """Robomimic Can / Square with a segmented object point cloud and 13-d EEF state (see module doc)."""
 
-    metadata = {"render_modes": []}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": CONTROL_HZ}
 
     def __init__(
         self,
@@ -129,7 +165,20 @@ class RobomimicEnv(gym.Env):
         camera: str = "agentview",
         image_size: tuple[int, int] = (240, 320),
         horizon: int | None = None,
+        scene: SceneRandomization | str | None = None,
+        render_mode: str | None = None,
     ):
+        """
+        Args:
+            task: ``"can"`` or ``"square"``.
+            num_points: points per cloud (None: every visible object pixel).
+            camera: the MuJoCo camera that observes the scene.
+            image_size: (height, width) of the depth/segmentation render.
+            horizon: episode length in steps (default: robomimic's 400).
+            scene: OOD setup (a setup name, a :class:`SceneRandomization` or None for the canonical
+                scene); only rigid motions and uniform scale (see the module docstring).
+            render_mode: ``"rgb_array"`` for :meth:`render` (an RGB frame for videos) or None.
+        """
         if task not in TASKS:
             raise ValueError(f"task must be one of {sorted(TASKS)}, got {task!r}")
         if num_points is not None and int(num_points) < 1:
@@ -144,6 +193,24 @@ class RobomimicEnv(gym.Env):
         self.horizon = int(spec["horizon"] if horizon is None else horizon)
         if self.horizon < 1:
             raise ValueError(f"horizon must be a positive number of steps, got {horizon}")
+        if isinstance(scene, str):
+            scene = get_setup(scene)
+        if scene is not None and not isinstance(scene, SceneRandomization):
+            raise TypeError(f"scene must be a SceneRandomization, a setup name or None, got {type(scene).__name__}")
+        if scene is not None and not scene.is_similarity:
+            raise ValueError(
+                f"the robomimic {task} task supports only rigid motions and uniform scale of the whole scene "
+                "(setups original, R, P, S_uniform, RSP_uniform): a non-uniform scale of the objects has no exact "
+                "form here (see equibot.envs.robomimic); use 'S_uniform' or 'RSP_uniform' instead"
+            )
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.scene = scene
+        self.render_mode = render_mode
+        self.center = np.asarray(spec["center"], dtype=np.float64)
+        self._transform = SceneTransform.identity(self.center)
+        self._g = self._transform.as_sim3()
+        self._g_inv = self._g.inverse()
 
         os.environ.setdefault("MUJOCO_GL", "egl")
         import mujoco  # noqa: F401  (after MUJOCO_GL is set)
@@ -195,25 +262,23 @@ class RobomimicEnv(gym.Env):
             names = [model.camera(i).name for i in range(model.ncam)]
             raise ValueError(f"camera {self.camera!r} not in the model; available: {names}")
         self._cam_id = cam_id
-        targets = []
-        for name in TASKS[self.task]["bodies"]:
-            bid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)
-            if bid < 0:
-                raise RuntimeError(f"body {name!r} not found in the {TASKS[self.task]['env_name']} model")
-            targets.append(bid)
-        # geoms of the target bodies and their descendants
-        in_target = np.zeros(model.nbody, dtype=bool)
-        for b in range(model.nbody):
-            a = b
-            while True:
-                if a in targets:
-                    in_target[b] = True
-                    break
-                if a == 0:
-                    break
-                a = int(model.body_parentid[a])
-        self._target_body_ids = tuple(targets)
-        self._target_geom = in_target[np.asarray(model.geom_bodyid)]
+        # one geom -> group table: group index of the geoms of each target body and its
+        # descendants, -1 elsewhere
+        parent = np.asarray(model.body_parentid)
+        body_group = np.full(model.nbody, -1, dtype=np.int64)
+        for gi, names in enumerate(TASKS[self.task]["bodies"]):
+            for name in names:
+                bid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)
+                if bid < 0:
+                    raise RuntimeError(f"body {name!r} not found in the {TASKS[self.task]['env_name']} model")
+                for b in range(model.nbody):
+                    a = b
+                    while a != 0 and a != bid:
+                        a = int(parent[a])
+                    if a == bid:
+                        body_group[b] = gi
+        self._num_groups = len(TASKS[self.task]["bodies"])
+        self._geom_group = body_group[np.asarray(model.geom_bodyid)]
         if self._renderer is not None:
             self._renderer.close()
         h, w = self.image_size
@@ -242,22 +307,32 @@ class RobomimicEnv(gym.Env):
         r.disable_segmentation_rendering()
         obj_id, obj_type = seg[..., 0], seg[..., 1]
         is_geom = (obj_type == _MJOBJ_GEOM) & (obj_id >= 0)
-        mask = np.zeros(obj_id.shape, dtype=bool)
-        mask[is_geom] = self._target_geom[obj_id[is_geom]]
-        rows, cols = np.nonzero(mask)
-        if rows.size == 0:
-            raise RuntimeError(
-                f"the {self.task} object point cloud is empty: no pixel of bodies "
-                f"{list(TASKS[self.task]['bodies'])} is visible from camera {self.camera!r}"
-            )
+        group = np.full(obj_id.shape, -1, dtype=np.int64)
+        group[is_geom] = self._geom_group[obj_id[is_geom]]
+        rows, cols = np.nonzero(group >= 0)
+        pix_group = group[rows, cols]
         pts = unproject_depth(
             depth, float(model.cam_fovy[self._cam_id]), data.cam_xpos[self._cam_id], data.cam_xmat[self._cam_id], rows, cols
         )
+        # the goal bin's legs reach the floor under the table: keep the table top and what is on it
+        keep = pts[:, 2] >= TASKS[self.task]["table_z"] - 0.005
+        pts, pix_group = pts[keep], pix_group[keep]
+        counts = np.bincount(pix_group, minlength=self._num_groups)
+        if counts.min() == 0:
+            empty = [list(TASKS[self.task]["bodies"][g]) for g in np.flatnonzero(counts == 0)]
+            raise RuntimeError(
+                f"the {self.task} object point cloud has no pixel of bodies {empty}: they are out of view "
+                f"of camera {self.camera!r} or fully occluded"
+            )
         if self.num_points is not None:
-            n = self.num_points
-            idx = self.np_random.choice(len(pts), size=n, replace=len(pts) < n)
-            pts = pts[idx]
-        return pts.astype(np.float32)
+            share = np.full(self._num_groups, self.num_points // self._num_groups)
+            share[: self.num_points % self._num_groups] += 1
+            picks = []
+            for g in range(self._num_groups):
+                members = np.flatnonzero(pix_group == g)
+                picks.append(self.np_random.choice(members, size=int(share[g]), replace=len(members) < share[g]))
+            pts = pts[np.concatenate(picks)]
+        return pts
 
     def _state(self) -> np.ndarray:
         data = self._suite_env.sim.data._data
@@ -270,11 +345,20 @@ class RobomimicEnv(gym.Env):
         open1 = (q[0] - lo[0]) / span[0]
         open2 = (hi[1] - q[1]) / span[1]
         gripper = float(np.clip(0.5 * (open1 + open2), 0.0, 1.0))
-        state = np.concatenate([pos, rot[:, 0], rot[:, 2], [0.0, 0.0, -1.0], [gripper]])
-        return state.astype(np.float32)
+        return np.concatenate([pos, rot[:, 0], rot[:, 2], [0.0, 0.0, -1.0], [gripper]])
 
     def _obs(self) -> dict[str, np.ndarray]:
-        return {"pc": self._render_pc(), "state": self._state()}
+        """The observation in the episode's scene frame (float32; see the module docstring)."""
+        pc, state = self._render_pc(), self._state()
+        if not self._transform.is_identity:
+            pc = self._g.apply_points(pc)
+            state = self._g.apply(ROBOMIMIC_STATE_LAYOUT, state)
+        return {"pc": pc.astype(np.float32), "state": state.astype(np.float32)}
+
+    @property
+    def scene_transform(self) -> SceneTransform:
+        """The current episode's scene transform (canonical simulation frame -> observed frame)."""
+        return self._transform
 
     def _info(self) -> dict[str, Any]:
         success = bool(self._suite_env._check_success())
@@ -283,6 +367,16 @@ class RobomimicEnv(gym.Env):
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
+        # Exactly one draw for the scene, whatever the setup, so that the same seed gives the same
+        # objects under every setup (and R, P and RSP_uniform share their yaw / offset).
+        transform = (self.scene or SceneRandomization()).sample(self.np_random, SCENE_SIZE, self.center)
+        if options and options.get("scene_transform") is not None:
+            transform = options["scene_transform"]
+            if not isinstance(transform, SceneTransform):
+                raise TypeError("options['scene_transform'] must be a SceneTransform")
+        self._transform = transform
+        self._g = transform.as_sim3()
+        self._g_inv = self._g.inverse()
         sub_seed = int(self.np_random.integers(0, 2**32 - 1))
         saved = np.random.get_state()
         try:
@@ -304,8 +398,10 @@ class RobomimicEnv(gym.Env):
         )
 
     def to_robosuite_action(self, action: Any) -> np.ndarray:
-        """The robosuite OSC_POSE + gripper action [7] for a (validated) world-frame velocity action."""
+        """The robosuite OSC_POSE + gripper action [7] for a velocity action in the scene frame."""
         a = self._validate_action(action)
+        if not self._transform.is_identity:
+            a = self._g_inv.apply(ROBOMIMIC_ACTION_LAYOUT, a)
         _, base_ori = self._robot.composite_controller.get_controller_base_pose(controller_name="right")
         r_base = np.asarray(base_ori, dtype=np.float64).reshape(3, 3)
         dpos = r_base.T @ (a[1:4] * CONTROL_DT)
@@ -326,6 +422,16 @@ class RobomimicEnv(gym.Env):
         terminated = info["success"]
         truncated = self._steps >= self.horizon
         return obs, float(info["score"]), terminated, truncated, info
+
+    def render(self) -> np.ndarray | None:
+        """An RGB uint8 frame [H, W, 3] from the observation camera (``render_mode="rgb_array"``)."""
+        if self.render_mode != "rgb_array":
+            return None
+        if not self._has_reset:
+            raise RuntimeError("call reset() before render()")
+        r = self._renderer
+        r.update_scene(self._suite_env.sim.data._data, camera=self._cam_id)
+        return r.render().copy()
 
     @property
     def suite_env(self):
