@@ -1,0 +1,106 @@
+"""A scripted demonstrator for the mobile bimanual tasks: it follows the task's waypoint sketch.
+
+The sketch (``env.expert_sketch()``, canonical coordinates in object-size units) is mapped to the
+world frame through the episode's scene transform, so the expert works in every scene setup. Each
+segment between waypoints is a linear path at the waypoint's speed (scaled with the scene), one
+plan point per control step; at every step the action is the closed-loop velocity towards the
+plan point, ``(plan - measured EEF) · 5 Hz``, clipped to ±``max_speed`` m/s per coordinate, with
+zero angular velocity and the waypoint's gripper command. Gaussian action noise with standard
+deviation ``noise · U(0, 1)`` m/s (drawn once per episode, as the reference) is added to the linear
+velocity; the recorded action is the executed, noisy one. After the sketch the expert holds still
+until the episode ends. Success filtering is the caller's job (``result["success"]``).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+import numpy as np
+
+from equibot.envs.mobile.base import CONTROL_HZ, MobileBimanualEnv
+from equibot.experts.recording import record_episode
+
+__all__ = ["MobileExpert", "generate_episode"]
+
+
+class MobileExpert:
+    """Waypoint-following demonstrator for a :class:`MobileBimanualEnv` (see the module docstring).
+
+    Args:
+        env: the (reset) environment.
+        seed: seed of the expert's noise RNG.
+        noise: action-noise scale (m/s); the episode's std is ``noise · U(0, 1)``.
+        max_speed: per-coordinate clip of the commanded linear velocity (m/s).
+    """
+
+    def __init__(self, env: MobileBimanualEnv, seed: int | None = None, noise: float = 0.02, max_speed: float = 1.0):
+        self.env = env
+        self.rng = np.random.default_rng(seed)
+        self.std = float(noise) * float(self.rng.uniform())
+        self.max_speed = float(max_speed)
+        self._plan: list[tuple[np.ndarray, np.ndarray]] = []
+        self._t = 0
+        self._build_plan()
+
+    def _build_plan(self) -> None:
+        env = self.env
+        g = env.scene_transform
+        grow = float(np.max(g.scale))
+        prev = env.eef_positions()
+        plan = []
+        for wp in env.expert_sketch():
+            target = env.to_world(np.asarray(wp.pos, dtype=np.float64))
+            dist = float(np.max(np.linalg.norm(target - prev, axis=1)))
+            n = max(1, math.ceil(dist / (wp.speed * grow) * CONTROL_HZ))
+            grip = np.asarray(wp.grip, dtype=np.float64)
+            for k in range(1, n + 1):
+                plan.append((prev + (target - prev) * (k / n), grip))
+            prev = target
+        self._plan = plan
+
+    @property
+    def plan_length(self) -> int:
+        """Control steps the sketch takes (the env's horizon should be at least this)."""
+        return len(self._plan)
+
+    def act(self, obs: dict) -> np.ndarray:
+        """The world-frame action [14] for the current step."""
+        t = min(self._t, len(self._plan) - 1)
+        point, grip = self._plan[t]
+        if self._t >= len(self._plan):
+            point = self.env.eef_positions()  # hold still after the sketch
+        self._t += 1
+        eef = obs["state"].reshape(2, 13)[:, :3].astype(np.float64)
+        v = np.clip((point - eef) * CONTROL_HZ, -self.max_speed, self.max_speed)
+        v = v + self.rng.normal(0.0, self.std, size=v.shape) if self.std > 0 else v
+        action = np.zeros((2, 7))
+        action[:, 0] = grip
+        action[:, 1:4] = v
+        return action.reshape(-1)
+
+
+def generate_episode(
+    env_cls: type[MobileBimanualEnv],
+    seed: int,
+    scene: Any = None,
+    num_points: int = 1024,
+    horizon: int | None = None,
+    expert_kwargs: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Roll out the expert for one episode of ``env_cls``.
+
+    Returns what :func:`~equibot.experts.recording.record_episode` returns: ``pc`` float32
+    [T, num_points, 3], ``state`` float32 [T, 26], ``action`` float32 [T, 14] (world frame),
+    ``success`` (final score >= the task's threshold), ``score`` (final), ``max_score``, ``seed``,
+    ``n_steps``, ``seconds``. The env is seeded with ``seed`` and the expert's noise with ``seed + 1``.
+    """
+    t0 = time.perf_counter()
+    env = env_cls(scene=scene, num_points=num_points, horizon=horizon)
+    try:
+        obs, _ = env.reset(seed=seed)
+        expert = MobileExpert(env, seed=seed + 1, **(expert_kwargs or {}))
+        return record_episode(env, obs, expert.act, seed, t0)
+    finally:
+        env.close()
