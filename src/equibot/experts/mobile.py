@@ -67,10 +67,8 @@ class MobileExpert:
 
     def act(self, obs: dict) -> np.ndarray:
         """The world-frame action [14] for the current step."""
-        t = min(self._t, len(self._plan) - 1)
-        point, grip = self._plan[t]
-        if self._t >= len(self._plan):
-            point = self.env.eef_positions()  # hold still after the sketch
+        # After the sketch, keep aiming at its last point (closed loop: noise does not accumulate).
+        point, grip = self._plan[min(self._t, len(self._plan) - 1)]
         self._t += 1
         eef = obs["state"].reshape(2, 13)[:, :3].astype(np.float64)
         v = np.clip((point - eef) * CONTROL_HZ, -self.max_speed, self.max_speed)

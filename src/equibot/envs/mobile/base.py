@@ -347,6 +347,9 @@ class MobileBimanualEnv(gym.Env):
         self._build_scene()
         self._robots = [self._load_robot(pos, heading) for pos, heading in self._robot_starts()]
         self._setup_camera()
+        # One physics step lets the state take effect (PyBullet updates a soft body's render mesh
+        # only when stepping, so the camera would not see the cloth before).
+        c.stepSimulation()
         self._steps = 0
         self._score_now = self._score()
         self._max_score = self._score_now
