@@ -93,6 +93,7 @@ FINGER_JOINTS = [9, 10]
 HAND_LINK = 8  # panda_hand: has a collision shape, so soft-body anchors attach to it
 EEF_LINK = 11  # panda_grasptarget: between the fingertips
 ARM_FORCES = [87.0] * 4 + [12.0] * 3
+ARM_POSITION_GAINS = [0.5] * 7
 FINGER_OPEN = 0.04  # per finger, metres
 ARM_LOWER = [-2.9671, -1.8326, -2.9671, -3.1416, -2.9671, -0.0873, -2.9671]
 ARM_UPPER = [2.9671, 1.8326, 2.9671, 0.0, 2.9671, 3.8223, 2.9671]
@@ -465,7 +466,12 @@ class MobileBimanualEnv(gym.Env):
         if ik:
             robot.joint_targets = self._ik(robot)
         self._client.setJointMotorControlArray(
-            robot.uid, ARM_JOINTS, p.POSITION_CONTROL, targetPositions=robot.joint_targets, forces=ARM_FORCES
+            robot.uid,
+            ARM_JOINTS,
+            p.POSITION_CONTROL,
+            targetPositions=robot.joint_targets,
+            forces=ARM_FORCES,
+            positionGains=ARM_POSITION_GAINS,  # PyBullet's default 0.1 lags ~20 % behind a moving target
         )
 
     def _set_gripper(self, robot: _Robot, closed: bool) -> None:
@@ -574,7 +580,8 @@ class MobileBimanualEnv(gym.Env):
                 out[f"cloth{bid}"] = self.cloth_vertices()
                 continue
             pos, orn = c.getBasePositionAndOrientation(bid)
-            joints = [s[0] for s in c.getJointStates(bid, range(c.getNumJoints(bid)))]
+            nj = c.getNumJoints(bid)
+            joints = [s[0] for s in c.getJointStates(bid, range(nj))] if nj else []
             out[f"body{bid}"] = np.array([*pos, *orn, *joints])
         for i, r in enumerate(self._robots):
             out[f"target{i}"] = np.array([*r.target_pos, *r.target_quat])

@@ -1,0 +1,164 @@
+"""The mobile bimanual tasks (Box Closing, Cloth Folding): determinism, rewards, action checks,
+OOD scene transforms and the scripted demonstrators."""
+
+import math
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pybullet")
+from scipy.spatial import cKDTree  # noqa: E402
+
+from equibot.envs.mobile.close import BoxClosingEnv  # noqa: E402
+from equibot.envs.mobile.fold import ClothFoldingEnv  # noqa: E402
+from equibot.envs.ood import SceneTransform, get_setup  # noqa: E402
+from equibot.experts.mobile import generate_episode  # noqa: E402
+
+ENVS = [BoxClosingEnv, ClothFoldingEnv]
+
+
+def _action(rng: np.random.Generator) -> np.ndarray:
+    a = np.zeros((2, 7))
+    a[:, 0] = rng.uniform(size=2)
+    a[:, 1:4] = rng.normal(0, 0.05, size=(2, 3))
+    a[:, 4:] = rng.normal(0, 0.1, size=(2, 3))
+    return a.reshape(-1)
+
+
+@pytest.mark.parametrize("env_cls", ENVS)
+def test_reset_and_step_are_deterministic(env_cls):
+    env = env_cls(num_points=256)
+    try:
+        runs = []
+        for _ in range(2):
+            obs, _ = env.reset(seed=3)
+            rng = np.random.default_rng(0)
+            trace = [obs]
+            for _ in range(2):
+                obs, r, term, trunc, info = env.step(_action(rng))
+                trace.append(obs)
+            runs.append(trace)
+        for a, b in zip(*runs):
+            assert a["pc"].shape == (256, 3) and a["pc"].dtype == np.float32
+            assert a["state"].shape == (26,) and a["state"].dtype == np.float32
+            np.testing.assert_array_equal(a["pc"], b["pc"])
+            np.testing.assert_array_equal(a["state"], b["state"])
+        assert 0.0 <= info["score"] <= 1.0 and not term
+    finally:
+        env.close()
+
+
+def test_state_layout_fields():
+    env = BoxClosingEnv(num_points=64)
+    try:
+        obs, _ = env.reset(seed=0)
+        s = obs["state"].reshape(2, 13)
+        np.testing.assert_allclose(s[:, 9:12], [[0, 0, -1]] * 2)  # gravity
+        np.testing.assert_allclose(s[:, 6:9], [[0, 0, -1]] * 2, atol=1e-3)  # hand points down
+        np.testing.assert_allclose(np.linalg.norm(s[:, 3:6], axis=1), 1.0, atol=1e-4)
+        assert np.all((s[:, 12] >= 0) & (s[:, 12] <= 1))
+        # an angular velocity is in rad/s: 0.5 rad/s about z for one 0.2 s step turns the hand 0.1 rad
+        a = np.zeros(14)
+        a[6] = 0.5
+        obs2, *_ = env.step(a)
+        x0, x1 = s[0, 3:6], obs2["state"][3:6]
+        angle = math.atan2(x0[0] * x1[1] - x0[1] * x1[0], float(x0 @ x1))
+        assert angle == pytest.approx(0.1, abs=0.01)
+    finally:
+        env.close()
+
+
+def test_box_closing_reward_low_at_start_one_when_closed():
+    env = BoxClosingEnv(num_points=64)
+    try:
+        _, info = env.reset(seed=1)
+        assert info["score"] < 0.5 and not info["success"]
+        env.set_flap_angles([math.pi] * 3)
+        assert env._score() == pytest.approx(1.0, abs=1e-6)
+    finally:
+        env.close()
+
+
+def test_cloth_folding_reward_low_at_start_high_when_folded():
+    env = ClothFoldingEnv(num_points=64)
+    try:
+        _, info = env.reset(seed=1)
+        assert info["score"] < 0.05
+        env.set_cloth_folded()
+        assert env._score() > 0.95
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("bad", [np.full(14, np.nan), np.zeros(13), np.zeros((2, 7)), "go"])
+def test_bad_action_raises_and_leaves_sim_unchanged(bad):
+    env = BoxClosingEnv(num_points=64)
+    try:
+        env.reset(seed=0)
+        env.step(np.zeros(14))
+        before = env.sim_snapshot()
+        with pytest.raises(ValueError, match="action"):
+            env.step(bad)
+        after = env.sim_snapshot()
+        assert before.keys() == after.keys()
+        for k in before:
+            np.testing.assert_array_equal(before[k], after[k], err_msg=k)
+    finally:
+        env.close()
+
+
+def _full_obs(env_cls, seed, transform):
+    env = env_cls(num_points=64)
+    try:
+        obs, _ = env.reset(seed=seed, options={"scene_transform": transform})
+        return env.camera_cloud(), obs["state"].reshape(2, 13).astype(np.float64)
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("env_cls", ENVS)
+@pytest.mark.parametrize("setup", ["R", "P", "S_uniform"])
+def test_ood_transform_moves_cloud_and_state_with_the_scene(env_cls, setup):
+    g = get_setup(setup).sample(np.random.default_rng(7), 1.0)
+    assert not g.is_identity
+    cloud0, state0 = _full_obs(env_cls, 5, SceneTransform.identity())
+    cloud1, state1 = _full_obs(env_cls, 5, g)
+    # the camera moves with the scene: the transformed scene looks the same, every point moved by g
+    expected = g.apply_points(cloud0)
+    assert abs(len(cloud1) - len(cloud0)) <= 0.02 * len(cloud0)
+    d = cKDTree(cloud1).query(expected)[0]
+    s = float(g.scale[0])
+    assert np.percentile(d, 95) < 3e-3 * s and np.median(d) < 1e-3 * s
+    # end-effector positions are points, rotation columns and gravity directions
+    np.testing.assert_allclose(state1[:, :3], g.apply_points(state0[:, :3]), atol=2e-3 * s)
+    R = g.rotation
+    np.testing.assert_allclose(state1[:, 3:6], state0[:, 3:6] @ R.T, atol=2e-3)
+    np.testing.assert_allclose(state1[:, 6:9], state0[:, 6:9] @ R.T, atol=2e-3)
+    np.testing.assert_allclose(state1[:, 9:], state0[:, 9:])
+
+
+def test_nonuniform_scale_builds_a_scaled_box():
+    g = SceneTransform(scale=np.array([1.2, 1.5, 1.1]))
+    env = BoxClosingEnv(num_points=64)
+    try:
+        env.reset(seed=0, options={"scene_transform": g})
+        lo, hi = (np.array(v) for v in env.sim.getAABB(env._box, -1))
+        np.testing.assert_allclose(hi - lo, [0.145 * 1.2, 0.12 * 1.5, 0.115 * 1.1], atol=3e-3)
+    finally:
+        env.close()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [0, 1])
+def test_box_closing_demonstrator_succeeds(seed):
+    ep = generate_episode(BoxClosingEnv, seed, num_points=256)
+    assert ep["success"], ep["score"]
+    assert ep["pc"].shape == (ep["n_steps"], 256, 3) and ep["action"].shape == (ep["n_steps"], 14)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [0, 1])
+def test_cloth_folding_demonstrator_succeeds(seed):
+    ep = generate_episode(ClothFoldingEnv, seed, num_points=256)
+    assert ep["success"], ep["score"]
+    assert ep["state"].shape == (ep["n_steps"], 26)
