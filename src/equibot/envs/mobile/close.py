@@ -137,17 +137,17 @@ class BoxClosingEnv(MobileBimanualEnv):
             # above the fingertips, reaching further forward) passes above it instead of pressing it down.
             push_z = max(length * math.sin(q0) - 0.025, 0.004) + tip_to_eef
             pts = [
-                (beyond + up * 0.12, 0.2),  # high above the approach point
-                (beyond + up * push_z, 0.15),  # down, beyond the tip
+                (beyond + up * 0.12, 0.3),  # high above the approach point
+                (beyond + up * push_z, 0.2),  # down, beyond the tip
                 (side + up * push_z, 0.08),  # push horizontally: the flap swings up
-                (side + up * (0.45 * length + tip_to_eef), 0.08),  # rise along its outer face
+                (side + up * max(0.45 * length + tip_to_eef, push_z), 0.08),  # rise along its outer face (never down)
             ]
             r = 0.7 * length
             for deg in (100.0, 120.0, 140.0, 160.0, 172.0):
                 a = math.radians(deg)
                 pts.append((hinge + r * (out * math.cos(a) + up * math.sin(a)) + up * (tip_to_eef + 0.006), 0.08))
             top = pts[-1][0] + up * 0.10
-            pts += [(top, 0.15), (hinge + out * (length + 0.1) + up * (top[2] - hinge[2]), 0.2)]  # retreat up, then out
+            pts += [(top, 0.2), (hinge + out * (length + 0.1) + up * (top[2] - hinge[2]), 0.3)]  # retreat up, then out
             return pts
 
         q0 = self._params["flap_angles"]
