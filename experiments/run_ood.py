@@ -17,25 +17,11 @@ Example (the committed Push T result)::
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
-import subprocess
-import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
-from datetime import datetime, timezone
 from pathlib import Path
 
-
-def sh(cmd: list[str], log: Path) -> None:
-    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    with open(log, "a") as f:
-        f.write(f"$ {' '.join(cmd)}\n")
-        f.flush()
-        proc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=env)
-    if proc.returncode:
-        raise SystemExit(f"command failed ({proc.returncode}): {' '.join(cmd)}; see {log}")
+from _runner import EQUIBOT, load_run_info, save_run_info, sh
 
 
 def main() -> None:
@@ -58,15 +44,9 @@ def main() -> None:
     work.mkdir(parents=True, exist_ok=True)
     log = work / "log.txt"
     info_path = out / "run_info.json"
-    info = json.loads(info_path.read_text()) if info_path.exists() else {}
-    info.update({
-        "command": "python " + " ".join(sys.argv),
-        "machine": f"{platform.machine()} {platform.processor()}, {os.cpu_count()} cores, Python {platform.python_version()}",
-        "date": datetime.now(timezone.utc).strftime("%Y-%m-%d"),
-        "settings": vars(args),
-    })
-    durations = info.setdefault("durations_s", {})
-    exe = [sys.executable, "-m", "equibot.cli"]
+    info = load_run_info(info_path, vars(args))
+    durations = info["durations_s"]
+    exe = EQUIBOT
 
     t0 = time.perf_counter()
     data = work / f"{args.task}_demos.zarr"
@@ -95,13 +75,13 @@ def main() -> None:
     with ThreadPoolExecutor(args.jobs) as pool:
         for key, dt in pool.map(train, runs):
             durations[f"train_{key[0]}_s{key[1]}"] = durations.get(f"train_{key[0]}_s{key[1]}", 0) + dt
-        info_path.write_text(json.dumps(info, indent=2))
+        save_run_info(info_path, info)
         for key, dt in pool.map(evaluate, runs):
             durations[f"eval_{key[0]}_s{key[1]}"] = durations.get(f"eval_{key[0]}_s{key[1]}", 0) + dt
     sh(exe + ["report", "--runs", *map(str, runs.values()), "--out", str(out), "--setups", *args.setups,
               "--title", f"{args.task}: {args.demos} demos, {args.steps} steps, seeds {args.seeds}, {args.episodes} episodes/setup"], log)
     durations["total_this_invocation"] = time.perf_counter() - t0
-    info_path.write_text(json.dumps(info, indent=2))
+    save_run_info(info_path, info)
     print((out / "results.md").read_text())
 
 

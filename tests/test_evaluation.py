@@ -17,7 +17,7 @@ from PIL import Image
 
 from equibot.envs.pusht import PushTEnv
 from equibot.evaluation.protocol import aggregate, evaluate_run
-from equibot.evaluation.report import write_results
+from equibot.evaluation.report import write_data_efficiency_results, write_results
 from equibot.evaluation.rollout import evaluate
 from equibot.evaluation.stats import summarize, wilson_interval
 from equibot.tasks import METHODS, build_policy, get_task
@@ -230,6 +230,35 @@ def test_write_results(tmp_path):
         write_results({"dp": {"original": {"mean": 1.0}}}, tmp_path / "bad", title="x")
 
 
+def test_write_data_efficiency_results(tmp_path):
+    def cell(k, n):
+        return summarize([{"score": float(i < k), "success": i < k} for i in range(n)])
+
+    results = {
+        "can": {"dp": {"25": cell(1, 10), "100": cell(8, 10), "50": cell(4, 10)},
+                "equibot": {"25": cell(6, 10), "50": cell(7, 10), "100": cell(9, 10)}},
+        "square": {"equibot": {"25": cell(2, 10)}},
+    }
+    out = tmp_path / "de"
+    md = write_data_efficiency_results(results, out, title="Data efficiency")
+    assert sorted(p.name for p in out.iterdir()) == ["results.json", "results.md", "results.png"]
+    data = json.loads((out / "results.json").read_text())
+    assert data["can"]["dp"]["25"]["success_rate"] == pytest.approx(0.1)
+    assert set(data["can"]["equibot"]) == {"25", "50", "100"} and data["square"]["equibot"]["25"]["n"] == 10
+    lines = md.splitlines()
+    i = lines.index("## `can`")
+    assert lines[i + 2] == "| Method | 25 demos | 50 demos | 100 demos |"  # counts in numeric order
+    assert lines[i + 4].startswith("| EquiBot | 60 % [") and lines[i + 5].startswith("| DP | 10 % [")
+    lo, hi = results["can"]["dp"]["100"]["success_ci95"]
+    assert f"80 % [{100 * lo:.0f}, {100 * hi:.0f}] (n=10)" in lines[i + 5]
+    with Image.open(out / "results.png") as im:
+        assert im.format == "PNG" and im.size[0] > 300
+    with pytest.raises(ValueError, match="demonstration counts"):
+        write_data_efficiency_results({"can": {"dp": {"few": cell(1, 2)}}}, tmp_path / "bad", title="x")
+    with pytest.raises(ValueError, match="summarize"):
+        write_data_efficiency_results({"can": {"dp": {"25": {"mean": 1.0}}}}, tmp_path / "bad", title="x")
+
+
 # ------------------------------------------------------------------------------------- protocol
 def test_evaluate_run_and_aggregate(task, tiny_equibot, tmp_path):
     run = tmp_path / "equibot_s0"
@@ -256,6 +285,12 @@ def test_aggregate_missing_file(tmp_path):
         aggregate({"dp": [run]}, ["RSP"])
     msg = str(e.value)
     assert str(run / "eval" / "RSP.json") in msg and f"equibot eval --run {run}" in msg
+
+
+def test_evaluate_run_refuses_setups_the_task_lacks(task, tmp_path):
+    narrow = dataclasses.replace(task, setups=("original", "R"))
+    with pytest.raises(ValueError, match=r"no OOD setup \['S'\]; its setups are \['original', 'R'\]"):
+        evaluate_run(tmp_path, narrow, ["original", "S"], episodes=1, progress=False)
 
 
 def test_evaluate_run_without_checkpoints(task, tmp_path):

@@ -39,6 +39,8 @@ class TaskSpec:
         score_key: the ``info`` entry reported as the episode score at its end.
         policy_overrides: CPU-sized policy settings per method (merged into the policy preset).
         train_overrides: CPU-sized training settings (merged into :class:`TrainConfig`).
+        setups: the OOD setups (names in :data:`equibot.envs.ood.OOD_SETUPS`) the task's
+            environment can build; evaluation refuses others with the list.
     """
 
     name: str
@@ -54,6 +56,13 @@ class TaskSpec:
     score_key: str = "score"
     policy_overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
     train_overrides: dict[str, Any] = field(default_factory=dict)
+    setups: tuple[str, ...] = ("original", "R", "S", "S_uniform", "P", "RSP", "RSP_uniform")
+
+    def check_setups(self, setups) -> None:
+        """Raise a ValueError naming the supported setups if any of ``setups`` is not one of them."""
+        bad = [s for s in setups if s not in self.setups]
+        if bad:
+            raise ValueError(f"task {self.name!r} has no OOD setup {bad}; its setups are {list(self.setups)}")
 
 
 @dataclass(frozen=True)
@@ -147,7 +156,6 @@ def _pusht() -> TaskSpec:
 
 def _robomimic_task(name: str) -> TaskSpec:
     """Robomimic Can / Square (needs the ``[robomimic]`` extra; robosuite is imported when an env is built)."""
-    import functools
 
     from .envs.robomimic import ROBOMIMIC_ACTION_LAYOUT, ROBOMIMIC_STATE_LAYOUT, SCENE_SIZE, TASKS
 
@@ -170,7 +178,7 @@ def _robomimic_task(name: str) -> TaskSpec:
     return TaskSpec(
         name=name,
         make_env=make_env,
-        generate_episode=functools.partial(generate_episode),
+        generate_episode=generate_episode,
         state_layout=ROBOMIMIC_STATE_LAYOUT,
         action_layout=ROBOMIMIC_ACTION_LAYOUT,
         num_points=num_points,
@@ -181,6 +189,8 @@ def _robomimic_task(name: str) -> TaskSpec:
         score_key="score",
         policy_overrides={"equibot": dict(common), "dp": dict(common)},
         train_overrides=dict(batch_size=32, lr=1e-4, warmup_steps=200),
+        # rigid motions and uniform scale of the whole scene only (see equibot.envs.robomimic)
+        setups=("original", "R", "P", "S_uniform", "RSP_uniform"),
     )
 
 

@@ -76,6 +76,7 @@ def evaluate_run(
         checkpoint, then seed.
     """
     run_dir = Path(run_dir)
+    task.check_setups(setups)
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     if num_checkpoints < 1:

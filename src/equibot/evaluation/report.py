@@ -4,6 +4,9 @@
 (``mean``, ``std`` (ddof=0), ``success_rate``, ``n``, ``success_ci95``, ``mean_ci95``). The figure
 is a grouped bar chart like the paper's Fig. 4: one group per setup (Original, R, S, P, R+S+P in
 that order when present, then any others), one bar per method (fixed colours), std error bars.
+
+:func:`write_data_efficiency_results` writes the same three files for the data-efficiency
+experiment (``{task: {method: {num_demos: cell}}}``, a figure like the paper's Fig. 5).
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ from ..io import atomic_target, atomic_write_text
 
 __all__ = [
     "write_results",
+    "write_data_efficiency_results",
     "method_display_name",
     "setup_display_name",
     "order_setups",
@@ -172,4 +176,98 @@ def write_results(results: dict, out_dir: Path, title: str, task_key: str | None
     md = _markdown(results, methods, setups, title, task_key)
     atomic_write_text(out_dir / "results.md", md)
     _plot(results, methods, setups, f"{title} ({task_key})" if task_key else title, out_dir / "results.png")
+    return md
+
+
+# ------------------------------------------------------------------------------------------
+# The data-efficiency experiment: {task: {method: {num_demos: cell}}}
+# ------------------------------------------------------------------------------------------
+
+
+def _check_data_efficiency(results: dict) -> None:
+    if not isinstance(results, dict) or not results:
+        raise ValueError("results must be a non-empty {task: {method: {num_demos: cell}}} dict")
+    for task, by_method in results.items():
+        if not isinstance(by_method, dict) or not by_method:
+            raise ValueError(f"results[{task!r}] must be a non-empty {{method: {{num_demos: cell}}}} dict")
+        _check(by_method)
+        for m, row in by_method.items():
+            for k in row:
+                if not str(k).isdigit():
+                    raise ValueError(f"results[{task!r}][{m!r}] keys must be demonstration counts like '25', got {k!r}")
+
+
+def _demo_counts(by_method: dict) -> list[str]:
+    return sorted({str(k) for row in by_method.values() for k in row}, key=int)
+
+
+def write_data_efficiency_results(results: dict, out_dir: Path, title: str, notes: str = "") -> str:
+    """Write the data-efficiency experiment's ``results.json``, ``results.md`` and ``results.png``.
+
+    Args:
+        results: ``{task: {method: {"25": cell, "50": cell, ...}}}`` (demonstration counts as
+            strings), cells from :func:`~equibot.evaluation.stats.summarize`.
+        out_dir: created if needed; every file is written atomically.
+        title: the markdown heading and the figure's title.
+        notes: markdown appended to ``results.md`` (e.g. a table of offline metrics).
+
+    The figure is like the paper's Fig. 5: one panel per task, success rate against the number of
+    demonstrations, one line per method, with the Wilson 95 % interval as error bars.
+    """
+    _check_data_efficiency(results)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    results = {t: {m: {str(k): c for k, c in row.items()} for m, row in bm.items()} for t, bm in results.items()}
+    atomic_write_text(out_dir / "results.json", json.dumps(_jsonable(results), indent=2) + "\n")
+
+    lines = [f"# {title}", ""]
+    for task, by_method in results.items():
+        counts = _demo_counts(by_method)
+        lines += [f"## `{task}`", "", "| Method | " + " | ".join(f"{k} demos" for k in counts) + " |",
+                  "|---|" + "---|" * len(counts)]
+        for m in order_methods(by_method):
+            cells = []
+            for k in counts:
+                c = by_method[m].get(k)
+                if c is None:
+                    cells.append("—")
+                    continue
+                lo, hi = c.get("success_ci95", (float("nan"), float("nan")))
+                cells.append(f"{100 * c['success_rate']:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}] (n={int(c['n'])})")
+            lines.append(f"| {method_display_name(m)} | " + " | ".join(cells) + " |")
+        lines.append("")
+    lines += ["Cells: success rate with its Wilson 95 % interval and the number of evaluation episodes "
+              "(pooled over training seeds × checkpoints × episodes).", ""]
+    md = "\n".join(lines) + (notes.rstrip() + "\n" if notes else "")
+    atomic_write_text(out_dir / "results.md", md)
+
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    tasks = list(results)
+    fig = Figure(figsize=(3.4 * len(tasks) + 1.2, 3.2), dpi=150)
+    FigureCanvasAgg(fig)
+    extra = iter(_EXTRA_COLORS * 4)
+    for i, task in enumerate(tasks):
+        ax = fig.add_subplot(1, len(tasks), i + 1)
+        by_method = results[task]
+        for m in order_methods(by_method):
+            ks = sorted(by_method[m], key=int)
+            xs = [int(k) for k in ks]
+            ys = [100 * by_method[m][k]["success_rate"] for k in ks]
+            ci = [by_method[m][k].get("success_ci95", (y / 100, y / 100)) for k, y in zip(ks, ys)]
+            yerr = [[y - 100 * lo for y, (lo, _) in zip(ys, ci)], [100 * hi - y for y, (_, hi) in zip(ys, ci)]]
+            ax.errorbar(xs, ys, yerr=yerr, marker="o", capsize=3, color=METHOD_COLORS.get(m) or next(extra),
+                        label=method_display_name(m))
+        ax.set_xticks(sorted({int(k) for k in _demo_counts(by_method)}))
+        ax.set_xlabel("demonstrations")
+        ax.set_ylabel("success rate (%)")
+        ax.set_ylim(-5, 105)
+        ax.set_title(task)
+        ax.spines[["top", "right"]].set_visible(False)
+    fig.axes[-1].legend(frameon=False, fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    with atomic_target(out_dir / "results.png", suffix=".png") as tmp:
+        fig.savefig(tmp, format="png", bbox_inches="tight")
     return md

@@ -1,0 +1,180 @@
+"""The paper's data-efficiency experiment (Fig. 5) on this machine: success rate against the number
+of demonstrations, in distribution (the Original setup), per task and method.
+
+Steps, each resumable (re-running the same command skips what is done and continues the rest):
+
+1. per task, ``max(--demos)`` scripted demonstrations (``equibot demos``); a run trained on N
+   demonstrations uses the first N episodes of that store (``equibot train --num-demos N``), so the
+   smaller sets are subsets of the larger ones;
+2. training, one run per task x method x N x seed, ``--jobs`` runs at a time, one thread each;
+3. evaluation of every run on the Original setup with the same fixed episode seeds;
+4. the held-out action error of every run (:mod:`equibot.evaluation.offline`): its executed
+   actions against the demonstrator's on ``--holdout`` demonstrations no run was trained on (the
+   episodes after the largest training set), cached in ``<run>/eval/heldout.json``;
+5. the report: ``results.json`` keyed ``{task: {method: {"25": cell, ...}}}`` (cells as in the OOD
+   experiments: mean, std, success_rate, n, success_ci95, mean_ci95), ``results.md``,
+   ``results.png`` and ``run_info.json`` (command, machine, durations, date) in ``--out``.
+
+Robomimic tasks need the ``[robomimic]`` extra and ``MUJOCO_GL=egl`` (set here when unset).
+
+Example (the committed result; see experiments/robomimic/README.md)::
+
+    python experiments/run_data_efficiency.py --tasks can --out experiments/robomimic --work runs/exp_robomimic \
+        --demos 25 50 100 --steps 1500 --batch-size 16 --seeds 0 --episodes 10 --jobs 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+from _runner import EQUIBOT, load_run_info, save_run_info, sh
+
+
+def heldout_error(run: Path, data: Path, episodes, num_windows: int) -> dict:
+    """The run's held-out action error (newest checkpoint), cached in ``run/eval/heldout.json``."""
+    from equibot.evaluation.offline import heldout_action_error
+    from equibot.evaluation.protocol import list_checkpoints
+    from equibot.policies import load_policy
+
+    cache = run / "eval" / "heldout.json"
+    ckpt = list_checkpoints(run)[-1]
+    key = {"checkpoint": ckpt.name, "episodes": list(episodes), "windows": num_windows}
+    if cache.exists():
+        stored = json.loads(cache.read_text())
+        if stored.get("key") == key:
+            return stored["result"]
+    res = heldout_action_error(load_policy(ckpt), data, list(episodes), num_windows=num_windows, seed=0)
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    tmp = cache.with_suffix(".tmp")
+    tmp.write_text(json.dumps({"key": key, "result": res}, indent=1))
+    tmp.replace(cache)
+    return res
+
+
+def heldout_markdown(heldout: dict, args) -> str:
+    """A table of the held-out action errors: one row per task x method, one column per size."""
+    sizes = sorted(args.demos)
+    fields = list(next(iter(heldout.values()))["fields"])
+    lines = [f"## Held-out action error ({args.holdout} demonstrations not used for training, "
+             f"{args.holdout_windows} windows, newest checkpoint; lower is better)", "",
+             "Per cell: " + ", ".join(f"`{f}`" for f in fields) + " — the mean over windows of the error of the "
+             "executed actions (norm for vectors, absolute for scalars), averaged over seeds.", "",
+             "| Task | Method | " + " | ".join(f"{n} demos" for n in sizes) + " |",
+             "|---|---|" + "---|" * len(sizes)]
+    for task in args.tasks:
+        for m in args.methods:
+            cells = []
+            for n in sizes:
+                vals = [heldout[(task, m, n, s)]["fields"] for s in args.seeds]
+                cells.append(" / ".join(f"{sum(v[f]['mean'] for v in vals) / len(vals):.3f}" for f in fields))
+            lines.append(f"| {task} | {m} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--tasks", nargs="+", default=["can", "square"])
+    ap.add_argument("--out", required=True, help="where the results are written (committed)")
+    ap.add_argument("--work", required=True, help="where demos and runs go (not committed)")
+    ap.add_argument("--methods", nargs="+", default=["equibot", "dp"])
+    ap.add_argument("--demos", type=int, nargs="+", default=[25, 50, 100], help="training-set sizes")
+    ap.add_argument("--steps", type=int, default=1500, help="training steps per run")
+    ap.add_argument("--batch-size", type=int, default=None, help="default: the task's")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0])
+    ap.add_argument("--episodes", type=int, default=10, help="evaluation episodes per run")
+    ap.add_argument("--checkpoints", type=int, default=1, help="last checkpoints evaluated per run")
+    ap.add_argument("--holdout", type=int, default=10, help="extra demonstrations kept out of training")
+    ap.add_argument("--holdout-windows", type=int, default=256, help="held-out windows scored per run")
+    ap.add_argument("--jobs", type=int, default=2, help="demo/training/evaluation processes at a time")
+    args = ap.parse_args()
+    os.environ.setdefault("MUJOCO_GL", "egl")
+
+    out, work = Path(args.out), Path(args.work)
+    out.mkdir(parents=True, exist_ok=True)
+    work.mkdir(parents=True, exist_ok=True)
+    log = work / "log.txt"
+    info_path = out / "run_info.json"
+    info = load_run_info(info_path, vars(args))
+    durations = info["durations_s"]
+    t0 = time.perf_counter()
+
+    data = {}
+    for task in args.tasks:
+        data[task] = work / f"{task}_demos.zarr"
+        t = time.perf_counter()
+        sh(EQUIBOT + ["demos", "--task", task, "--num", str(max(args.demos) + args.holdout), "--out", str(data[task]),
+                      "--workers", str(args.jobs)], log)
+        durations[f"demos_{task}"] = durations.get(f"demos_{task}", 0) + time.perf_counter() - t
+        save_run_info(info_path, info)
+
+    keys = [(task, m, n, s) for task in args.tasks for m in args.methods for n in sorted(args.demos) for s in args.seeds]
+    runs = {k: work / k[0] / f"{k[1]}_n{k[2]}_s{k[3]}" for k in keys}
+
+    def train(key):
+        task, m, n, s = key
+        t = time.perf_counter()
+        cmd = ["train", "--task", task, "--method", m, "--data", str(data[task]), "--run", str(runs[key]),
+               "--num-demos", str(n), "--seed", str(s), "--steps", str(args.steps), "--resume"]
+        if args.batch_size:
+            cmd += ["--batch-size", str(args.batch_size)]
+        sh(EQUIBOT + cmd, log)
+        return key, time.perf_counter() - t
+
+    def evaluate(key):
+        run = runs[key]
+        t = time.perf_counter()
+        if not (run / "eval" / "original.json").exists():
+            sh(EQUIBOT + ["eval", "--run", str(run), "--setups", "original", "--episodes", str(args.episodes),
+                          "--checkpoints", str(args.checkpoints), "--workers", "1", "--videos", "1"], log)
+        return key, time.perf_counter() - t
+
+    def name(kind, key):
+        return f"{kind}_{key[0]}_{key[1]}_n{key[2]}_s{key[3]}"
+
+    # train and evaluate each run as soon as it is trained, so partial results accumulate
+    def train_and_evaluate(key):
+        _, dt_train = train(key)
+        _, dt_eval = evaluate(key)
+        return key, dt_train, dt_eval
+
+    with ThreadPoolExecutor(args.jobs) as pool:
+        for key, dt_train, dt_eval in pool.map(train_and_evaluate, keys):
+            durations[name("train", key)] = durations.get(name("train", key), 0) + dt_train
+            durations[name("eval", key)] = durations.get(name("eval", key), 0) + dt_eval
+            save_run_info(info_path, info)
+
+    from equibot.evaluation.protocol import aggregate
+    from equibot.evaluation.report import write_data_efficiency_results
+
+    t = time.perf_counter()
+    heldout = {k: heldout_error(runs[k], data[k[0]], range(max(args.demos), max(args.demos) + args.holdout),
+                                args.holdout_windows) for k in keys} if args.holdout else {}
+    durations["heldout_error"] = time.perf_counter() - t
+    results: dict = {}
+    for task in args.tasks:
+        results[task] = {}
+        for m in args.methods:
+            results[task][m] = {}
+            for n in sorted(args.demos):
+                cell = aggregate({m: [runs[(task, m, n, s)] for s in args.seeds]}, ["original"])[m]["original"]
+                results[task][m][str(n)] = cell
+    title = (f"Data efficiency, Original setup: {args.steps} training steps, seeds {args.seeds}, "
+             f"{args.episodes} episodes per run")
+    notes = heldout_markdown(heldout, args) if heldout else ""
+    if heldout:
+        (out / "heldout_action_error.json").write_text(json.dumps(
+            {f"{t}/{m}/n{n}/s{s}": v for (t, m, n, s), v in heldout.items()}, indent=1) + "\n")
+    md = write_data_efficiency_results(results, out, title, notes=notes)
+    durations["total_this_invocation"] = time.perf_counter() - t0
+    save_run_info(info_path, info)
+    print(md)
+    print(json.dumps({k: round(v) for k, v in durations.items()}, indent=1))
+
+
+if __name__ == "__main__":
+    main()

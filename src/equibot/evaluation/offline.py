@@ -1,0 +1,89 @@
+"""Offline evaluation: how well a policy predicts held-out demonstrations' actions.
+
+Rollouts answer the question that matters (does the policy succeed?) but cost ~30 s per robomimic
+episode on a CPU and say nothing until a policy is good enough to succeed. The held-out action
+error is a cheap, graded companion: for windows of demonstrations the policy was *not* trained on,
+sample an action chunk from the policy's observations and compare its first ``action_horizon``
+actions (the part that would be executed) with the demonstrator's.
+
+Per window the error is averaged over the executed steps, field by field of the action layout:
+the Euclidean norm of the difference for geometric fields (e.g. linear velocity in m/s, angular
+velocity in rad/s), the absolute difference for scalar fields (e.g. the gripper command). Steps
+past an episode's end (padding) are excluded. Windows are drawn without replacement from all
+frames of the chosen episodes with a fixed seed, and the diffusion noise is seeded too, so the
+number is reproducible and every run is scored on the same windows.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from ..data.windows import WindowDataset
+
+__all__ = ["heldout_action_error"]
+
+
+@torch.no_grad()
+def heldout_action_error(
+    policy,
+    data: Path,
+    episodes: Sequence[int],
+    num_windows: int = 256,
+    seed: int = 0,
+    batch_size: int = 64,
+    action_padding: str = "zero",
+) -> dict:
+    """Mean per-field error of the policy's executed actions against the demonstrations'.
+
+    Args:
+        policy: has ``config`` (``obs_horizon``, ``pred_horizon``, ``action_horizon``,
+            ``num_points``, ``action_layout``) and ``predict_action_chunk(obs, generator=...)``
+            returning [B, Hp, A] in the world frame.
+        data: the episode store; ``episodes``: the held-out episode indices.
+        num_windows: windows scored (all frames if fewer).
+        seed: picks the windows and the clouds' subsamples and seeds the diffusion noise.
+        batch_size: windows per policy call.
+        action_padding: the task's padding (padded steps are excluded either way).
+
+    Returns:
+        ``{"windows": n, "fields": {name: {"mean", "std"}}}``: per field the mean and the population
+        std over windows of the per-window average error.
+    """
+    cfg = policy.config
+    ds = WindowDataset(data, cfg.obs_horizon, cfg.pred_horizon, num_points=cfg.num_points,
+                       action_padding=action_padding, episodes=list(episodes), seed=seed)
+    if len(ds) == 0:
+        raise ValueError(f"no frames in episodes {list(episodes)} of {data}")
+    rng = np.random.default_rng(seed)
+    picks = np.sort(rng.choice(len(ds), size=min(num_windows, len(ds)), replace=False))
+    layout = cfg.action_layout
+    ha = int(cfg.action_horizon)
+    gen = torch.Generator().manual_seed(int(seed))
+    per_field: dict[str, list[np.ndarray]] = {f.name: [] for f in layout.fields}
+    was_training = policy.training
+    policy.eval()
+    try:
+        for start in range(0, len(picks), batch_size):
+            idx = picks[start : start + batch_size]
+            samples = [ds[int(i)] for i in idx]
+            obs = {k: torch.stack([s[k] for s in samples]) for k in ("pc", "state")}
+            target = torch.stack([s["action"] for s in samples])[:, :ha].double().numpy()  # [b, Ha, A]
+            pred = policy.predict_action_chunk(obs, generator=gen)[:, :ha].double().cpu().numpy()
+            valid = np.stack([~ds.window_indices(int(i))[2][:ha] for i in idx])  # [b, Ha], False past the end
+            slices = layout.slices
+            for f in layout.fields:
+                sl = slices[f.name]
+                diff = pred[..., sl] - target[..., sl]
+                err = np.linalg.norm(diff, axis=-1) if f.kind != "scalar" else np.abs(diff).mean(-1)
+                per_field[f.name].append((err * valid).sum(1) / valid.sum(1))
+    finally:
+        policy.train(was_training)
+    fields = {}
+    for name, chunks in per_field.items():
+        e = np.concatenate(chunks)
+        fields[name] = {"mean": float(e.mean()), "std": float(e.std())}
+    return {"windows": int(len(picks)), "fields": fields}
