@@ -202,3 +202,41 @@ def _can() -> TaskSpec:
 @register_task("square")
 def _square() -> TaskSpec:
     return _robomimic_task("square")
+
+
+def _mobile_task(name: str, module: str, env_class: str) -> TaskSpec:
+    """A mobile bimanual PyBullet task (``equibot.envs.mobile``): two arms, 1024-point object cloud."""
+    import importlib
+
+    mod = importlib.import_module(f"equibot.envs.mobile.{module}")
+    env_cls = getattr(mod, env_class)
+
+    def make_env(scene=None, render_mode=None):
+        return env_cls(scene=scene, num_points=1024, render_mode=render_mode)
+
+    common = dict(noise_scheduler="ddim", num_inference_steps=8)
+    return TaskSpec(
+        name=name,
+        make_env=make_env,
+        generate_episode=mod.generate_episode,
+        state_layout=mod.STATE_LAYOUT,
+        action_layout=mod.ACTION_LAYOUT,
+        num_points=1024,  # the paper's setting for the mobile tasks
+        max_episode_steps=int(env_cls.default_horizon),
+        workspace_center=np.asarray(mod.WORKSPACE_CENTER, dtype=np.float64),
+        workspace_size=float(mod.WORKSPACE_SIZE),
+        action_padding="zero",  # velocities
+        score_key="score",  # the reward at the episode's end, as the paper reports
+        policy_overrides={"equibot": dict(common, num_points=1024), "dp": dict(common, num_points=1024)},
+        train_overrides=dict(batch_size=16, lr=1e-4, warmup_steps=200),
+    )
+
+
+@register_task("close")
+def _close() -> TaskSpec:
+    return _mobile_task("close", "close", "BoxClosingEnv")
+
+
+@register_task("fold")
+def _fold() -> TaskSpec:
+    return _mobile_task("fold", "fold", "ClothFoldingEnv")
