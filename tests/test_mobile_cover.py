@@ -1,0 +1,161 @@
+"""Object Covering: the coverage reward (exact, on synthetic clouds and on a cloth dropped on the box),
+determinism, action checks, R/P/uniform-S scene transforms, and the scripted demonstrator."""
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pybullet")
+from scipy.spatial import Delaunay, cKDTree  # noqa: E402
+
+from equibot.envs.mobile.cover import ObjectCoveringEnv, box_coverage, generate_episode  # noqa: E402
+from equibot.envs.ood import SceneTransform, get_setup  # noqa: E402
+from equibot.experts.mobile import generate_episode as generate_mobile_episode  # noqa: E402
+
+LO, HI = np.zeros(3), np.array([0.10, 0.07, 0.05])
+
+
+def _box_corners(lo, hi):
+    return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+
+
+def test_box_coverage_exact_on_synthetic_hulls():
+    # a hull around the box covers all of it; one through its middle half of it; flat or disjoint nothing
+    assert box_coverage(_box_corners(LO - 0.01, HI + 0.01), LO, HI) == 1.0
+    half = _box_corners(LO - 0.01, np.array([0.05, 0.08, 0.06]))
+    assert box_coverage(half, LO, HI) == pytest.approx(0.5, abs=1e-9)
+    flat = np.random.default_rng(0).uniform(-0.2, 0.2, size=(50, 3)) * [1, 1, 0]
+    assert box_coverage(flat, LO, HI) == 0.0
+    assert box_coverage(_box_corners(HI + 0.01, HI + 0.1), LO, HI) == 0.0
+    # a random hull: the exact volume agrees with a Monte Carlo estimate
+    rng = np.random.default_rng(1)
+    pts = rng.uniform(-0.02, 0.09, size=(40, 3))
+    samples = rng.uniform(LO, HI, size=(200_000, 3))
+    mc = float(np.mean(Delaunay(pts).find_simplex(samples) >= 0))
+    assert box_coverage(pts, LO, HI) == pytest.approx(mc, abs=5e-3)
+
+
+def _action(rng: np.random.Generator) -> np.ndarray:
+    a = np.zeros((2, 7))
+    a[:, 0] = rng.uniform(size=2)
+    a[:, 1:4] = rng.normal(0, 0.05, size=(2, 3))
+    a[:, 4:] = rng.normal(0, 0.1, size=(2, 3))
+    return a.reshape(-1)
+
+
+def test_reset_and_step_are_deterministic():
+    env = ObjectCoveringEnv(num_points=256)
+    try:
+        runs = []
+        for _ in range(2):
+            obs, _ = env.reset(seed=3)
+            rng = np.random.default_rng(0)
+            trace = [obs]
+            for _ in range(2):
+                obs, r, term, trunc, info = env.step(_action(rng))
+                trace.append(obs)
+            runs.append(trace)
+        for a, b in zip(*runs):
+            assert a["pc"].shape == (256, 3) and a["pc"].dtype == np.float32
+            assert a["state"].shape == (26,) and a["state"].dtype == np.float32
+            np.testing.assert_array_equal(a["pc"], b["pc"])
+            np.testing.assert_array_equal(a["state"], b["state"])
+        assert 0.0 <= info["score"] <= 1.0 and not term
+    finally:
+        env.close()
+
+
+def test_reward_zero_at_start_one_with_the_cloth_draped_on_the_box():
+    env = ObjectCoveringEnv(num_points=64)
+    try:
+        _, info = env.reset(seed=1)
+        assert info["score"] == 0.0 and not info["success"]
+        # the cloud sees both objects: the box and the cloth in front of it
+        cloud = env.to_canonical(env.camera_cloud())
+        assert cloud[:, 1].min() < -0.3 and cloud[:, 2].max() > 0.045
+        # a cloth hull exactly as large as the box covers it, in the world frame of a transformed scene too
+        assert env.coverage(env.to_world(_box_corners(*env.box_bounds()))) == pytest.approx(1.0)
+        assert env.drop_cloth_on_box(steps=360) > 0.95
+    finally:
+        env.close()
+
+
+def test_reward_is_invariant_under_the_scene_transform():
+    g = SceneTransform(yaw=0.7, scale=np.array([1.2, 1.5, 1.1]), offset=np.array([0.3, -0.4, 0.0]))
+    rng = np.random.default_rng(2)
+    canonical_nodes = rng.uniform([-0.04, -0.04, 0.0], [0.04, 0.04, 0.06], size=(60, 3))
+    values = []
+    for transform in (SceneTransform.identity(), g):
+        env = ObjectCoveringEnv(num_points=64)
+        try:
+            env.reset(seed=0, options={"scene_transform": transform})
+            values.append(env.coverage(env.to_world(canonical_nodes)))
+            # the box is built at its scaled size and world pose
+            lo, hi = (np.array(v) for v in env.sim.getAABB(env._box, -1))
+            corners = env.to_world(_box_corners(*env.box_bounds()))
+            np.testing.assert_allclose(lo, corners.min(0), atol=3e-3)
+            np.testing.assert_allclose(hi, corners.max(0), atol=3e-3)
+        finally:
+            env.close()
+    assert 0.05 < values[0] < 0.95
+    assert values[1] == pytest.approx(values[0], abs=1e-9)
+
+
+@pytest.mark.parametrize("bad", [np.full(14, np.nan), np.zeros(13), np.zeros((2, 7))])
+def test_bad_action_raises_and_leaves_sim_unchanged(bad):
+    env = ObjectCoveringEnv(num_points=64)
+    try:
+        env.reset(seed=0)
+        env.step(np.zeros(14))
+        before = env.sim_snapshot()
+        with pytest.raises(ValueError, match="action"):
+            env.step(bad)
+        after = env.sim_snapshot()
+        assert before.keys() == after.keys()
+        for k in before:
+            np.testing.assert_array_equal(before[k], after[k], err_msg=k)
+    finally:
+        env.close()
+
+
+def _full_obs(seed, transform):
+    env = ObjectCoveringEnv(num_points=64)
+    try:
+        obs, _ = env.reset(seed=seed, options={"scene_transform": transform})
+        return env.camera_cloud(), obs["state"].reshape(2, 13).astype(np.float64)
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("setup", ["R", "P", "S_uniform"])
+def test_ood_transform_moves_cloud_and_state_with_the_scene(setup):
+    g = get_setup(setup).sample(np.random.default_rng(7), 1.0)
+    assert not g.is_identity
+    cloud0, state0 = _full_obs(5, SceneTransform.identity())
+    cloud1, state1 = _full_obs(5, g)
+    expected = g.apply_points(cloud0)
+    assert abs(len(cloud1) - len(cloud0)) <= 0.02 * len(cloud0)
+    d = cKDTree(cloud1).query(expected)[0]
+    s = float(g.scale[0])
+    assert np.percentile(d, 95) < 3e-3 * s and np.median(d) < 1e-3 * s
+    np.testing.assert_allclose(state1[:, :3], g.apply_points(state0[:, :3]), atol=2e-3 * s)
+    R = g.rotation
+    np.testing.assert_allclose(state1[:, 3:6], state0[:, 3:6] @ R.T, atol=2e-3)
+    np.testing.assert_allclose(state1[:, 6:9], state0[:, 6:9] @ R.T, atol=2e-3)
+    np.testing.assert_allclose(state1[:, 9:], state0[:, 9:])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [0, 1])
+def test_object_covering_demonstrator_succeeds(seed):
+    # CI-sized: the sketch takes 29 steps; 36 leave 7 for the released cloth to settle (the full
+    # 50-step episodes succeed too, see benchmarks/results-mobile-envs.md)
+    ep = generate_mobile_episode(ObjectCoveringEnv, seed, num_points=256, horizon=36)
+    assert ep["success"], ep["score"]
+    assert ep["pc"].shape == (ep["n_steps"], 256, 3) and ep["action"].shape == (ep["n_steps"], 14)
+
+
+def test_module_generate_episode_is_the_canonical_1024_point_demo():
+    import inspect
+
+    assert inspect.signature(generate_episode).parameters.keys() == {"seed"}
+    assert ObjectCoveringEnv.task_name == "cover" and ObjectCoveringEnv.default_horizon >= 30
