@@ -1,4 +1,4 @@
-"""The scripted robomimic Can demonstrator (needs robosuite; skipped without it)."""
+"""The scripted robomimic Can and Square demonstrators (need robosuite; skipped without it)."""
 
 import numpy as np
 import pytest
@@ -30,3 +30,19 @@ def test_can_episode_dict(episodes):
     assert ep["seed"] == 0 and ep["seconds"] > 0
     # different seeds give different demonstrations
     assert not np.allclose(episodes[0]["state"][0], episodes[1]["state"][0])
+
+
+@pytest.fixture(scope="module")
+def square_episodes():
+    return [generate_episode(task="square", seed=s, num_points=64, max_steps=250) for s in (100, 101, 102)]
+
+
+def test_square_expert_succeeds(square_episodes):
+    summary = [(ep["seed"], ep["success"], ep["n_steps"]) for ep in square_episodes]
+    assert sum(ep["success"] for ep in square_episodes) >= 2, summary
+    ep = square_episodes[0]
+    t = ep["n_steps"]
+    assert ep["pc"].shape == (t, 64, 3) and ep["state"].shape == (t, 13) and ep["action"].shape == (t, 7)
+    assert np.isfinite(ep["action"]).all() and set(np.unique(ep["action"][:, 0])) <= {0.0, 1.0}
+    # the randomised demonstrations differ
+    assert not np.allclose(square_episodes[0]["action"][:20], square_episodes[1]["action"][:20])

@@ -1,12 +1,19 @@
 """Scripted demonstrators for robomimic Can and Square (:class:`~equibot.envs.robomimic.RobomimicEnv`).
 
-Square: see :class:`SquareExpert` (same control law; the gripper yaw is aligned with the nut's
-handle for the grasp and turned so that the nut is square to the peg for the placement).
-EXPERIMENTAL, not yet reliable: 6/10 successes on seeds 100-109 (~17 s per demonstration with 512
-points; failures run to the 400-step horizon, the nut typically left resting on top of the peg
-or dragged off it when the fingers open). Can is the tested demonstrator.
+Square: see :class:`SquareExpert` (same PI law, without integral wind-up; privileged nut and peg
+poses; fingers across the nut's handle, the nut's *centre* carried over the peg and its yaw
+aligned to 0 mod 90° before it is lowered, its xy corrected continuously while lowering).
+Measured with ``generate_episode(task="square", seed=s, num_points=512, max_steps=400)`` on 2 CPU
+cores shared with another long job (``OMP_NUM_THREADS=1``): 20/20 successes on seeds 100-119,
+99-143 steps (mean 117) per demonstration, 12.6 s mean (8.1-16.9 s) at the ~100 ms per step that
+the loaded machine gave then (the load average was ~4); at the ~42 ms per step measured with the
+machine less loaded (load ~1) that is ~5 s of stepping plus ~1 s to build the env. The episode
+ends on success with the nut still held (the grip site, at the handle, is far enough from the
+nut's centre for ``_check_success``). The previous version reached 4-6/10 on seeds 100-109
+in ~320 steps: it grasped the handle lengthwise (one finger inside the nut's hole, which then
+sat on the peg top), and a handle pointing +x put the grasp out of the arm's reach over the peg.
 
-The expert uses privileged simulator state: the can's position (``Can_main`` body) and its target
+Can: the expert uses privileged simulator state: the can's position (``Can_main`` body) and its target
 placement in the goal bin (robosuite's ``PickPlaceCan.target_bin_placements[object_id]``, the
 centre of the bin quarter that ``_check_success`` tests). It walks through a fixed sequence of
 phases, each a Cartesian waypoint for the grip site:
@@ -220,19 +227,53 @@ def _rz(a: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+_Q7_LIMIT = 2.5  # rad: planned joint-7 angles stay inside the Panda's ±2.8973 range
+_NUT_HALF_H = 0.01  # the square nut is 2 cm thick
+_HANDLE_R = 0.054  # the handle site's distance from the nut's centre (the hole)
+_TABLE_Z = 0.82  # NutAssembly's table top
+
+
 class SquareExpert:
     """Phase-machine expert for Square (square nut onto the square peg ``peg1``), privileged poses.
 
-    Phases: hover above the nut's handle with the gripper yaw aligned to the nut's (mod 180°),
-    descend, close, lift, carry so that the *nut centre* is above the peg while turning the gripper
-    so that the nut's yaw is 0 mod 90° (the peg is axis-aligned), lower until the nut is around the
-    peg (or stalls on it), open (until the fingers are open), retreat upwards. The same PI law on
-    the measured grip-site position as :class:`CanExpert`; the angular velocity is a proportional law
-    on the rotation to the target orientation (the initial pointing-down orientation turned about
-    world z), clipped to the OSC's 10 rad/s. Waypoint heights, gains and speeds are randomised.
+    Uses the nut's pose (``SquareNut_main`` body, the hole's centre; ``SquareNut_handle_site``) and
+    the peg's (``peg1`` body, its top from the peg geom's half-height). Phases:
+
+    1. ``approach`` the handle, 0.3–1.0 cm beyond the handle site (the fingers stay clear of the
+       nut's wall), gripper open, its yaw turning to the grasp yaw: fingers *across* the handle
+       (gripper yaw = nut yaw + 90° mod 180°). The height goal is a funnel: 4–7 cm above the grasp
+       point while the xy / yaw errors are large, shrinking to the grasp height as they vanish;
+    2. ``close`` until the finger opening stops changing (the fingers take ~10 steps);
+    3. ``lift`` the nut off the table (a missed grasp, nut still on the table, opens and restarts);
+    4. ``carry`` the *nut's centre* (measured every step; the goal for the grip site is the grip site
+       plus the nut-to-peg offset) over the peg, rising first when near the peg, and turn the gripper
+       to the placement yaw: handle pointing -x, +y or -y (never +x: the arm cannot reach that far
+       over the peg), the candidate with the least total rotation that keeps joint 7 (which turns
+       against the gripper yaw and with the arm's azimuth) inside its range. Within 3 cm of the peg
+       the yaw target is the nut's measured yaw to 0 mod 90° and the height goal falls to 0.8–1.4 cm
+       between the nut's bottom and the peg top; the phase ends once the nut's xy error is below
+       2–3 mm and its yaw error below 3°;
+    5. ``lower`` the nut, still correcting its xy towards the peg, slowly until its bottom is 1 cm
+       below the peg top, then fast. The episode ends on success (robosuite's ``_check_success``:
+       nut centre within 3 cm of the peg and below the table + 5 cm, the grip site, at the handle,
+       is > 4.2 cm from the nut centre) while the nut is still held. If the arm stalls with the nut
+       resting on top of the peg, it goes back to ``carry`` (re-lift to the alignment height and
+       re-centre; at most 4 times); a stall lower down (nut around the peg) goes on to
+    6. ``release`` (open, holding position) and ``retreat`` straight up.
+
+    The same PI law on the measured grip-site position as :class:`CanExpert`, except that the
+    integral only accumulates within 2 cm of the goal (no wind-up: with the OSC's lag a wound-up
+    integral overshot the handle and the peg by 2–4 cm); speed limit 1.1–1.4 m/s (the env clips each
+    component to 1 m/s), 0.3–0.4 m/s within 3 cm of the peg, 0.3–0.5 m/s while the nut enters the
+    peg. The angular velocity is a proportional law on the rotation to the target orientation (the
+    initial pointing-down orientation turned about world z), clipped to the OSC's 10 rad/s. Gains,
+    speeds, the grasp point, heights, tolerances and waiting times are drawn per episode from the
+    expert's RNG (all within the ranges measured to succeed).
+
+    Measured (2 CPU cores shared with another job, ``OMP_NUM_THREADS=1``): see the module docstring.
     """
 
-    PHASES = ("hover", "descend", "close", "lift", "carry", "lower", "release", "retreat")
+    PHASES = ("approach", "close", "lift", "carry", "lower", "release", "retreat", "regrasp")
 
     def __init__(self, env: RobomimicEnv, seed: int | None = None):
         if env.task != "square":
@@ -243,70 +284,156 @@ class SquareExpert:
         self.kp = r.uniform(10.0, 14.0)
         self.ki = r.uniform(12.0, 18.0)
         self.kr = r.uniform(7.0, 9.0)
-        self.v_fast = r.uniform(0.8, 1.0)
+        self.v_fast = r.uniform(1.1, 1.4)
         self.v_slow = r.uniform(0.3, 0.4)
-        self.hover_h = r.uniform(0.08, 0.12)
-        self.carry_z = r.uniform(1.03, 1.08)
-        self.close_steps = int(r.integers(7, 10))
+        self.v_enter = r.uniform(0.3, 0.5)
+        self.hover_h = r.uniform(0.04, 0.07)  # top of the approach funnel above the grasp point
+        self.grasp_dx = r.uniform(0.003, 0.010)  # along the handle, beyond the handle site
+        self.grasp_dz = r.uniform(-0.006, -0.002)  # grip site below the handle site
+        self.carry_dz = r.uniform(0.02, 0.04)  # extra nut height while away from the peg
+        self.align_dz = r.uniform(0.008, 0.014)  # nut bottom above the peg top while aligning
+        self.xy_tol = r.uniform(0.002, 0.003)
+        self.close_extra = int(r.integers(0, 3))
         self.phase = 0
         self.ps = 0
         self.integral = np.zeros(3)
         self.goal: np.ndarray | None = None
         self.grip = 0.0
         self.hist: list[np.ndarray] = []
-        sim = env.suite_env.sim
+        self.retries = 0
+        self.close_wait = 0
+        self.psi_grasp: float | None = None
+        self.psi_place: float | None = None
+        se = env.suite_env
+        sim = se.sim
         self._nut = sim.model.body_name2id("SquareNut_main")
         self._handle = sim.model.site_name2id("SquareNut_handle_site")
-        self._peg = env.suite_env.peg1_body_id
+        self._peg = se.peg1_body_id
+        gid = int(np.flatnonzero(np.asarray(sim.model.geom_bodyid) == self._peg)[0])
+        self.peg_top = float(sim.data.body_xpos[self._peg][2] + sim.model.geom_size[gid][2])
+        robot = se.robots[0].robot_model
+        self._q7 = sim.model.get_joint_qpos_addr(robot.joints[6])
+        self._base = np.array(sim.data.body_xpos[sim.model.body_name2id(robot.root_body)], dtype=np.float64)
         self.rot0 = np.array(sim.data.site_xmat[env._eef_site], dtype=np.float64).reshape(3, 3)
         self.psi0 = _yaw(self.rot0)
 
+    def _plan_yaws(self, p, psi, q7, nut_yaw, handle, peg) -> tuple[float, float]:
+        """(grasp, placement) gripper yaws with the least total rotation within joint 7's range."""
+
+        def az(xy):
+            return float(np.arctan2(xy[1] - self._base[1], xy[0] - self._base[0]))
+
+        best = None
+        for kg in range(-3, 4):
+            dg = _wrap(nut_yaw + np.pi / 2 - psi, np.pi) + kg * np.pi
+            q7g = q7 - dg + az(handle) - az(p)
+            if abs(q7g) > _Q7_LIMIT:
+                continue
+            for theta in (np.pi, np.pi / 2, -np.pi / 2):
+                place = peg[:2] + _HANDLE_R * np.array([np.cos(theta), np.sin(theta)])
+                for kp in (-1, 0, 1):
+                    dp = _wrap(theta - nut_yaw) + 2 * np.pi * kp
+                    if abs(q7g - dp + az(place) - az(handle)) > _Q7_LIMIT:
+                        continue
+                    cost = abs(dg) + abs(dp)
+                    if best is None or cost < best[0]:
+                        best = (cost, dg, dp)
+        if best is None:  # cannot happen for the Panda's range; fall back to the nearest yaws
+            best = (0.0, _wrap(nut_yaw + np.pi / 2 - psi, np.pi), _wrap(np.pi - nut_yaw, np.pi / 2))
+        _, dg, dp = best
+        return psi + dg, psi + dg + dp
+
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        """World-frame action [7] = (gripper, v [3], w [3]) for the current observation."""
         env, sim = self.env, self.env.suite_env.sim
         state = np.asarray(obs["state"], dtype=np.float64)
         p = state[:3]
-        self.hist.append(p.copy())
+        opening = float(state[12])
+        self.hist.append(np.r_[p, opening])
         rot = np.array(sim.data.site_xmat[env._eef_site], dtype=np.float64).reshape(3, 3)
         psi = _yaw(rot)
+        q7 = float(sim.data.qpos[self._q7])
         nut = np.array(sim.data.body_xpos[self._nut], dtype=np.float64)
-        nut_yaw = _yaw(np.array(sim.data.body_xmat[self._nut]).reshape(3, 3))
+        nut_yaw = _yaw(np.array(sim.data.body_xmat[self._nut], dtype=np.float64).reshape(3, 3))
         handle = np.array(sim.data.site_xpos[self._handle], dtype=np.float64)
         peg = np.array(sim.data.body_xpos[self._peg], dtype=np.float64)
+        nut_bottom = nut[2] - _NUT_HALF_H
+        nut_to_peg = peg[:2] - nut[:2]
+        dxy_peg = float(np.linalg.norm(nut_to_peg))
+        align_z = self.peg_top + self.align_dz + _NUT_HALF_H  # nut-centre height over the peg
+        if self.psi_grasp is None:
+            self.psi_grasp, self.psi_place = self._plan_yaws(p, psi, q7, nut_yaw, handle, peg)
         while True:
             name = self.PHASES[self.phase]
-            stalled = self.ps >= 6 and float(np.linalg.norm(p - self.hist[-4])) < 0.002
-            if name in ("hover", "descend", "close"):
-                psi_t = psi + _wrap(nut_yaw - psi, np.pi)  # fingers across the handle
+            stalled = self.ps >= 6 and float(np.linalg.norm(p - self.hist[-4][:3])) < 0.002
+            if name == "approach":
+                psi_t = self.psi_grasp
+                ang = abs(_wrap(self.psi_grasp - psi))
+            elif name == "close":
+                psi_t = psi + _wrap(nut_yaw + np.pi / 2 - psi, np.pi)  # follow the handle
+                ang = 0.0
             else:
-                psi_t = psi + _wrap(-nut_yaw, np.pi / 2)  # nut square to the peg
-            if name == "hover":
-                self.goal = np.r_[handle[:2], handle[2] + self.hover_h]
-            elif name == "descend":
-                self.goal = np.r_[handle[:2], handle[2] - 0.005]
-            elif name == "lift" and self.goal is None:
-                self.goal = np.r_[p[:2], self.carry_z]
+                ang = abs(_wrap(nut_yaw, np.pi / 2))  # the nut's yaw error to the peg
+                if name in ("lift", "carry") and dxy_peg > 0.03:
+                    psi_t = self.psi_place
+                else:
+                    psi_t = psi + _wrap(-nut_yaw, np.pi / 2)
+            if name == "approach":
+                gxy = handle[:2] + self.grasp_dx * np.array([np.cos(nut_yaw), np.sin(nut_yaw)])
+                exy = float(np.linalg.norm(gxy - p[:2]))
+                f = min(self.hover_h, 3.0 * max(exy - 0.004, 0.0) + 0.15 * max(ang - 0.05, 0.0))
+                self.goal = np.r_[gxy, handle[2] + self.grasp_dz + f]
+            elif name == "lift":
+                if self.goal is None:
+                    self.goal = p.copy()
+                self.goal = np.r_[self.goal[:2], p[2] + align_z + self.carry_dz - nut[2]]
             elif name == "carry":
-                self.goal = np.r_[p[:2] + peg[:2] - nut[:2], self.carry_z]
+                zg = p[2] + align_z + min(self.carry_dz, max(dxy_peg - 0.005, 0.0)) - nut[2]
+                if nut_bottom < self.peg_top + 0.005 and dxy_peg < 0.12:
+                    xy = self.goal[:2] if self.goal is not None else p[:2]  # rise first
+                else:
+                    xy = p[:2] + nut_to_peg
+                self.goal = np.r_[xy, zg]
             elif name == "lower":
-                self.goal = np.r_[p[:2] + peg[:2] - nut[:2], p[2] - (nut[2] - 0.86)]
-            elif name == "retreat" and self.goal is None:
-                self.goal = np.r_[p[:2], 1.0]
+                self.goal = np.r_[p[:2] + nut_to_peg, p[2] + _TABLE_Z - 0.01 - nut[2]]
+            elif name in ("retreat", "regrasp") and self.goal is None:
+                self.goal = np.r_[p[:2], p[2] + 0.1]
             elif self.goal is None:
                 self.goal = p.copy()
             err = self.goal - p
             dist = float(np.linalg.norm(err))
             exy = float(np.linalg.norm(err[:2]))
-            ang = abs(_wrap(psi_t - psi))
-            done = {
-                "hover": dist < 0.02 and exy < 0.006 and ang < 0.05,
-                "descend": dist < 0.006 or stalled,
-                "close": self.ps >= self.close_steps,
-                "lift": dist < 0.03,
-                "carry": exy < 0.006 and ang < 0.03,
-                "lower": nut[2] < 0.88 or (stalled and self.ps > 10) or self.ps > 60,
-                "release": state[12] > 0.95 or self.ps >= 20,
-                "retreat": False,
-            }[name]
+            if name == "approach":
+                done = (abs(err[2]) < 0.012 and exy < 0.005 and ang < 0.08) or (stalled and exy < 0.006 and ang < 0.1)
+            elif name == "close":
+                settled = len(self.hist) >= 3 and abs(self.hist[-1][3] - self.hist[-2][3]) < 0.004
+                if settled and self.ps >= 3:
+                    self.close_wait += 1
+                done = self.close_wait > self.close_extra or self.ps >= 25
+            elif name == "lift":
+                done = nut[2] > _TABLE_Z + _NUT_HALF_H + 0.03
+                if not done and self.ps > 12 and nut[2] < _TABLE_Z + _NUT_HALF_H + 0.01:
+                    self.phase = self.PHASES.index("regrasp") - 1  # missed: open, start again
+                    done = True
+            elif name == "carry":
+                done = dxy_peg < self.xy_tol and ang < 0.05 and nut_bottom < self.peg_top + self.align_dz + 0.006
+            elif name == "lower":
+                done = nut[2] < _TABLE_Z + _NUT_HALF_H + 0.03 or (stalled and nut_bottom < self.peg_top - 0.01)
+                if not done and stalled and self.retries < 4:
+                    self.retries += 1  # resting on top of the peg: re-lift and re-centre
+                    self.phase = self.PHASES.index("carry") - 1
+                    done = True
+            elif name == "release":
+                done = opening > 0.9 or self.ps >= 20
+            elif name == "regrasp":
+                done = opening > 0.9 or self.ps >= 15
+                if done:
+                    self.phase = -1
+                    self.psi_grasp = None
+                    self.close_wait = 0
+                    self.retries += 1
+            else:
+                done = False
             if not done:
                 break
             self.phase += 1
@@ -314,15 +441,18 @@ class SquareExpert:
             self.integral[:] = 0.0
             self.goal = None
             self.hist = self.hist[-1:]
+            if self.psi_grasp is None:
+                self.psi_grasp, self.psi_place = self._plan_yaws(p, psi, q7, nut_yaw, handle, peg)
         if name == "close":
             self.grip = 1.0
-        elif name == "release":
+        elif name in ("release", "regrasp"):
             self.grip = 0.0
-        self.integral = np.clip(self.integral + err * CONTROL_DT, -0.01, 0.01)
+        if dist < 0.02:  # conditional integration: no wind-up over long motions
+            self.integral = np.clip(self.integral + err * CONTROL_DT, -0.01, 0.01)
         v = self.kp * err + self.ki * self.integral
         if name == "lower":
-            vmax = 0.25
-        elif (name == "descend" and dist < 0.05) or (name == "carry" and exy < 0.03):
+            vmax = self.v_enter if nut_bottom > self.peg_top - 0.01 else self.v_fast
+        elif name == "carry" and dxy_peg < 0.03:
             vmax = self.v_slow
         else:
             vmax = self.v_fast
