@@ -7,7 +7,8 @@ Measured with ``generate_episode(task="square", seed=s, num_points=512, max_step
 cores shared with another long job (``OMP_NUM_THREADS=1``): 20/20 successes on seeds 100-119,
 99-143 steps (mean 117) per demonstration, 12.6 s mean (8.1-16.9 s) at the ~100 ms per step that
 the loaded machine gave then (the load average was ~4); at the ~42 ms per step measured with the
-machine less loaded (load ~1) that is ~5 s of stepping plus ~1 s to build the env. The episode
+machine less loaded (load ~1) that is ~5 s of stepping plus ~1 s to build the env. Also 40/40 on
+seeds 0-39 (a 48 x 64 render, which changes nothing in the physics; mean 120 steps). The episode
 ends on success with the nut still held (the grip site, at the handle, is far enough from the
 nut's centre for ``_check_success``). The previous version reached 4-6/10 on seeds 100-109
 in ~320 steps: it grasped the handle lengthwise (one finger inside the nut's hole, which then
