@@ -44,6 +44,7 @@ __all__ = [
     "OOD_SETUPS",
     "DEFAULT_POSITION_STD",
     "get_setup",
+    "resolve_scene",
 ]
 
 #: Standard deviation of the "P" offset, in units of the task's workspace size (the reference uses
@@ -285,3 +286,16 @@ def get_setup(name: str) -> SceneRandomization:
         raise ValueError(
             f"unknown OOD setup {name!r}; valid setups are {list(OOD_SETUPS)}"
         ) from None
+
+
+def resolve_scene(scene: "SceneRandomization | str | None") -> "SceneRandomization | None":
+    """An environment's ``scene`` argument as a :class:`SceneRandomization` (None: canonical scenes).
+
+    Accepts a setup name of :data:`OOD_SETUPS`, a :class:`SceneRandomization` or None; anything
+    else raises a TypeError, an unknown name a ValueError listing the setups.
+    """
+    if isinstance(scene, str):
+        scene = get_setup(scene)
+    if scene is not None and not isinstance(scene, SceneRandomization):
+        raise TypeError(f"scene must be a SceneRandomization, a setup name or None, got {type(scene).__name__}")
+    return scene

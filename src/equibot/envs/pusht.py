@@ -61,7 +61,7 @@ import pymunk
 from gymnasium import spaces
 
 from equibot.envs.actions import check_action
-from equibot.envs.ood import SceneRandomization, SceneTransform, get_setup
+from equibot.envs.ood import SceneRandomization, SceneTransform, resolve_scene
 from equibot.geometry import SIM3, Layout
 
 __all__ = [
@@ -363,10 +363,7 @@ class PushTEnv(gym.Env):
         success_threshold: float = SUCCESS_THRESHOLD,
     ) -> None:
         super().__init__()
-        if isinstance(scene, str):
-            scene = get_setup(scene)
-        if scene is not None and not isinstance(scene, SceneRandomization):
-            raise TypeError(f"scene must be a SceneRandomization, a setup name or None, got {type(scene).__name__}")
+        scene = resolve_scene(scene)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         if int(horizon) < 1:

@@ -87,7 +87,7 @@ import numpy as np
 from gymnasium import spaces
 
 from equibot.envs.actions import check_action
-from equibot.envs.ood import SceneRandomization, SceneTransform, get_setup
+from equibot.envs.ood import SceneRandomization, SceneTransform, resolve_scene
 from equibot.layouts import EEF_STATE, EEF_VELOCITY_ACTION
 
 __all__ = [
@@ -193,10 +193,7 @@ class RobomimicEnv(gym.Env):
         self.horizon = int(spec["horizon"] if horizon is None else horizon)
         if self.horizon < 1:
             raise ValueError(f"horizon must be a positive number of steps, got {horizon}")
-        if isinstance(scene, str):
-            scene = get_setup(scene)
-        if scene is not None and not isinstance(scene, SceneRandomization):
-            raise TypeError(f"scene must be a SceneRandomization, a setup name or None, got {type(scene).__name__}")
+        scene = resolve_scene(scene)
         if scene is not None and not scene.is_similarity:
             raise ValueError(
                 f"the robomimic {task} task supports only rigid motions and uniform scale of the whole scene "

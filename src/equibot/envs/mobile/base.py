@@ -63,7 +63,7 @@ from gymnasium import spaces
 from pybullet_utils.bullet_client import BulletClient
 
 from equibot.envs.actions import check_action
-from equibot.envs.ood import SceneRandomization, SceneTransform, get_setup
+from equibot.envs.ood import SceneRandomization, SceneTransform, resolve_scene
 from equibot.layouts import eef_state_layout, eef_velocity_action_layout
 
 __all__ = [
@@ -230,10 +230,7 @@ class MobileBimanualEnv(gym.Env):
         seed: int | None = None,
     ) -> None:
         super().__init__()
-        if isinstance(scene, str):
-            scene = get_setup(scene)
-        if scene is not None and not isinstance(scene, SceneRandomization):
-            raise TypeError(f"scene must be a SceneRandomization, a setup name or None, got {type(scene).__name__}")
+        scene = resolve_scene(scene)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         horizon = self.default_horizon if horizon is None else int(horizon)
