@@ -2,7 +2,8 @@
 observation), the camera + cloud alone, and one scripted demonstration's wall time.
 
 Run with ``OMP_NUM_THREADS=1 python benchmarks/bench_mobile_envs.py`` (writes
-``benchmarks/results-mobile-envs.md``; ``--out -`` prints only).
+``benchmarks/results-mobile-envs.md``; ``--out -`` prints only; ``--tasks cover`` times one task, whose row
+then goes into the results file by hand, since writing the file keeps only the timed tasks' rows).
 """
 
 from __future__ import annotations
@@ -16,10 +17,11 @@ import time
 import numpy as np
 
 from equibot.envs.mobile.close import BoxClosingEnv
+from equibot.envs.mobile.cover import ObjectCoveringEnv
 from equibot.envs.mobile.fold import ClothFoldingEnv
 from equibot.experts.mobile import generate_episode
 
-TASKS = {"close": BoxClosingEnv, "fold": ClothFoldingEnv}
+TASKS = {"close": BoxClosingEnv, "cover": ObjectCoveringEnv, "fold": ClothFoldingEnv}
 
 
 def _timeit(fn, n: int) -> float:
@@ -55,11 +57,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--steps", type=int, default=10, help="control steps timed per env")
     ap.add_argument("--demos", type=int, default=2, help="demonstrations timed per env")
+    ap.add_argument("--tasks", nargs="+", choices=list(TASKS), default=list(TASKS), help="tasks to time (default: all)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results-mobile-envs.md"))
     args = ap.parse_args()
     rows = []
-    for name, cls in TASKS.items():
-        r = bench(cls, args.steps, args.demos)
+    for name in args.tasks:
+        r = bench(TASKS[name], args.steps, args.demos)
         rows.append(
             f"| {name} | {r['reset_s']:.2f} | {r['step_s']:.3f} ({r['substeps']} sub-steps) | "
             f"{r['camera_cloud_s'] * 1e3:.0f} | {r['demo_s']:.1f} ({r['demo_steps']} steps) | {r['demo_success']} |"
@@ -72,7 +75,8 @@ def main() -> None:
             f"- date: {datetime.date.today().isoformat()}",
             f"- machine: {platform.processor() or platform.machine()}, {os.cpu_count()}-core CPU shared with other jobs, "
             f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}",
-            f"- command: `OMP_NUM_THREADS=1 python benchmarks/bench_mobile_envs.py --steps {args.steps} --demos {args.demos}`",
+            f"- command: `OMP_NUM_THREADS=1 python benchmarks/bench_mobile_envs.py --steps {args.steps} --demos {args.demos}"
+            f" --tasks {' '.join(args.tasks)}`",
             "",
             "| task | reset (s) | step (s) | camera + cloud (ms) | demonstration (s) | demos successful |",
             "|---|---|---|---|---|---|",

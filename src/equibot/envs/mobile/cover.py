@@ -92,11 +92,13 @@ def box_coverage(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
     """``V(box ∩ hull(points)) / V(box)`` for the axis-aligned box ``[lo, hi]`` and points [V, 3].
 
     Exact (half-space intersection of the hull's and the box's facets); 0 when the hull has no
-    volume or misses the box.
+    volume or misses the box. Under 10 ms for the 225 cloth nodes (small next to a 0.6 s step).
     """
     pts = np.asarray(points, dtype=np.float64)
     lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
     box_volume = float(np.prod(hi - lo))
+    if not np.all(np.isfinite(pts)):
+        raise ValueError("box_coverage: the cloth's nodes are not finite (did the simulation blow up?)")
     if len(pts) < 4 or np.any(pts.max(0) <= lo) or np.any(pts.min(0) >= hi):
         return 0.0
     try:
@@ -182,9 +184,9 @@ class ObjectCoveringEnv(MobileBimanualEnv):
             self.sim.removeBody(self._cloth_id)
         sx, sy = self.cloth_size
         pos = self.to_world(np.asarray(canonical_centre, dtype=np.float64))
-        self._cloth_id = self.sim.loadSoftBody(
-            cloth_grid_obj(sx, sy, CLOTH_GRID), basePosition=pos.tolist(), baseOrientation=self.world_quat(0.0), scale=1.0, **COVER_CLOTH_PARAMS
-        )
+        mesh = cloth_grid_obj(sx, sy, CLOTH_GRID)
+        quat = self.world_quat(0.0)
+        self._cloth_id = self.sim.loadSoftBody(mesh, basePosition=pos.tolist(), baseOrientation=quat, scale=1.0, **COVER_CLOTH_PARAMS)
         self._object_ids = [self._box, self._cloth_id]
 
     def _robot_starts(self) -> list[tuple[np.ndarray, float]]:
@@ -232,7 +234,7 @@ class ObjectCoveringEnv(MobileBimanualEnv):
         29 control steps at 0.08-0.1 m/s; the dragged cloth slides up the box's near face and over
         its top, and the released cloth lies draped with its far edge ~8 cm and its near edge ~15 cm
         beyond the box's faces. Measured (2-core machine shared with other jobs, one thread): final
-        reward 1.0 on seeds 0-3 of the canonical scene, seed 0 in RSP and seed 1 in S, 32-50 s per
+        reward 1.0 on seeds 0-3 of the canonical scene, seed 0 in RSP and seed 1 in S, 32-54 s per
         50-step demonstration.
         """
         c = self._cloth_canonical()
