@@ -355,6 +355,10 @@ class EpisodeStore:
             "action": ((self._action_layout.size,), np.dtype(np.float32)),
             **self._extra,
         }
+        # meta/episode_ends first: a writer grows the data arrays before it commits an episode in
+        # episode_ends, so data arrays opened *after* it are at least as long as what it commits
+        # (opened before it, they could be older than a commit made in between).
+        self._ends_arr = self._get_array("meta/episode_ends")
         self._arrays: dict[str, zarr.Array] = {}
         for key, (shape, dtype) in expected.items():
             arr = self._get_array(f"data/{key}")
@@ -364,7 +368,6 @@ class EpisodeStore:
                     f"{arr.dtype}, but the attributes imply {shape} and {dtype}; {REGENERATE}"
                 )
             self._arrays[key] = arr
-        self._ends_arr = self._get_array("meta/episode_ends")
         if self._ends_arr.ndim != 1 or self._ends_arr.dtype != np.int64:
             raise StoreError(f"{where}: meta/episode_ends must be int64 [E], found {self._ends_arr.dtype} {self._ends_arr.shape}")
 
