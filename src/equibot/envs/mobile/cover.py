@@ -234,8 +234,8 @@ class ObjectCoveringEnv(MobileBimanualEnv):
         29 control steps at 0.08-0.1 m/s; the dragged cloth slides up the box's near face and over
         its top, and the released cloth lies draped with its far edge ~8 cm and its near edge ~15 cm
         beyond the box's faces. Measured (2-core machine shared with other jobs, one thread): final
-        reward 1.0 on seeds 0-3 of the canonical scene, seed 0 in RSP and seed 1 in S, 32-54 s per
-        50-step demonstration.
+        reward 1.0 on seeds 0-3 of the canonical scene, seeds 0 and 4 in RSP, 1 and 5 in S, 6 in R
+        and 7 in P, 29-54 s per 50-step demonstration.
         """
         c = self._cloth_canonical()
         b = self._box_canonical()
