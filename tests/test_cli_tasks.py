@@ -18,7 +18,7 @@ SIMULATOR = {"close": "pybullet", "fold": "pybullet", "can": "robosuite", "squar
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("task", ["close", "can"])
+@pytest.mark.parametrize("task", ["close", "can"])  # fold and cover: a cloth step costs ~0.6 s
 def test_task_demos_train_eval(task, tmp_path, monkeypatch):
     if importlib.util.find_spec(SIMULATOR[task]) is None:
         pytest.skip(f"{SIMULATOR[task]} is not installed")

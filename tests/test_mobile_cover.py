@@ -34,36 +34,6 @@ def test_box_coverage_exact_on_synthetic_hulls():
     assert box_coverage(pts, LO, HI) == pytest.approx(mc, abs=5e-3)
 
 
-def _action(rng: np.random.Generator) -> np.ndarray:
-    a = np.zeros((2, 7))
-    a[:, 0] = rng.uniform(size=2)
-    a[:, 1:4] = rng.normal(0, 0.05, size=(2, 3))
-    a[:, 4:] = rng.normal(0, 0.1, size=(2, 3))
-    return a.reshape(-1)
-
-
-def test_reset_and_step_are_deterministic():
-    env = ObjectCoveringEnv(num_points=256)
-    try:
-        runs = []
-        for _ in range(2):
-            obs, _ = env.reset(seed=3)
-            rng = np.random.default_rng(0)
-            trace = [obs]
-            for _ in range(2):
-                obs, r, term, trunc, info = env.step(_action(rng))
-                trace.append(obs)
-            runs.append(trace)
-        for a, b in zip(*runs):
-            assert a["pc"].shape == (256, 3) and a["pc"].dtype == np.float32
-            assert a["state"].shape == (26,) and a["state"].dtype == np.float32
-            np.testing.assert_array_equal(a["pc"], b["pc"])
-            np.testing.assert_array_equal(a["state"], b["state"])
-        assert 0.0 <= info["score"] <= 1.0 and not term
-    finally:
-        env.close()
-
-
 def test_reward_zero_at_start_one_with_the_cloth_draped_on_the_box():
     env = ObjectCoveringEnv(num_points=64)
     try:
@@ -98,50 +68,6 @@ def test_reward_is_invariant_under_the_scene_transform():
             env.close()
     assert 0.05 < values[0] < 0.95
     assert values[1] == pytest.approx(values[0], abs=1e-9)
-
-
-@pytest.mark.parametrize("bad", [np.full(14, np.nan), np.zeros(13), np.zeros((2, 7))])
-def test_bad_action_raises_and_leaves_sim_unchanged(bad):
-    env = ObjectCoveringEnv(num_points=64)
-    try:
-        env.reset(seed=0)
-        env.step(np.zeros(14))
-        before = env.sim_snapshot()
-        with pytest.raises(ValueError, match="action"):
-            env.step(bad)
-        after = env.sim_snapshot()
-        assert before.keys() == after.keys()
-        for k in before:
-            np.testing.assert_array_equal(before[k], after[k], err_msg=k)
-    finally:
-        env.close()
-
-
-def _full_obs(seed, transform):
-    env = ObjectCoveringEnv(num_points=64)
-    try:
-        obs, _ = env.reset(seed=seed, options={"scene_transform": transform})
-        return env.camera_cloud(), obs["state"].reshape(2, 13).astype(np.float64)
-    finally:
-        env.close()
-
-
-@pytest.mark.parametrize("setup", ["R", "P", "S_uniform"])
-def test_ood_transform_moves_cloud_and_state_with_the_scene(setup):
-    g = get_setup(setup).sample(np.random.default_rng(7), 1.0)
-    assert not g.is_identity
-    cloud0, state0 = _full_obs(5, SceneTransform.identity())
-    cloud1, state1 = _full_obs(5, g)
-    expected = g.apply_points(cloud0)
-    assert abs(len(cloud1) - len(cloud0)) <= 0.02 * len(cloud0)
-    d = cKDTree(cloud1).query(expected)[0]
-    s = float(g.scale[0])
-    assert np.percentile(d, 95) < 3e-3 * s and np.median(d) < 1e-3 * s
-    np.testing.assert_allclose(state1[:, :3], g.apply_points(state0[:, :3]), atol=2e-3 * s)
-    R = g.rotation
-    np.testing.assert_allclose(state1[:, 3:6], state0[:, 3:6] @ R.T, atol=2e-3)
-    np.testing.assert_allclose(state1[:, 6:9], state0[:, 6:9] @ R.T, atol=2e-3)
-    np.testing.assert_allclose(state1[:, 9:], state0[:, 9:])
 
 
 @pytest.mark.slow

@@ -1,5 +1,7 @@
-"""The mobile bimanual tasks (Box Closing, Cloth Folding): determinism, rewards, action checks,
-OOD scene transforms and the scripted demonstrators."""
+"""The mobile bimanual tasks (Box Closing, Cloth Folding, Object Covering): determinism, rewards,
+action checks, OOD scene transforms and the scripted demonstrators. Checks that hold for every
+task are parametrised over :data:`ENVS`; Object Covering's own (its coverage reward) are in
+test_mobile_cover.py."""
 
 import math
 
@@ -10,11 +12,12 @@ pytest.importorskip("pybullet")
 from scipy.spatial import cKDTree  # noqa: E402
 
 from equibot.envs.mobile.close import BoxClosingEnv  # noqa: E402
+from equibot.envs.mobile.cover import ObjectCoveringEnv  # noqa: E402
 from equibot.envs.mobile.fold import ClothFoldingEnv  # noqa: E402
 from equibot.envs.ood import SceneTransform, get_setup  # noqa: E402
 from equibot.experts.mobile import generate_episode  # noqa: E402
 
-ENVS = [BoxClosingEnv, ClothFoldingEnv]
+ENVS = [BoxClosingEnv, ClothFoldingEnv, ObjectCoveringEnv]
 
 
 def _action(rng: np.random.Generator) -> np.ndarray:
@@ -90,9 +93,10 @@ def test_cloth_folding_reward_low_at_start_high_when_folded():
         env.close()
 
 
+@pytest.mark.parametrize("env_cls", [BoxClosingEnv, ObjectCoveringEnv])  # rigid only / with a cloth
 @pytest.mark.parametrize("bad", [np.full(14, np.nan), np.zeros(13), np.zeros((2, 7)), "go"])
-def test_bad_action_raises_and_leaves_sim_unchanged(bad):
-    env = BoxClosingEnv(num_points=64)
+def test_bad_action_raises_and_leaves_sim_unchanged(env_cls, bad):
+    env = env_cls(num_points=64)
     try:
         env.reset(seed=0)
         env.step(np.zeros(14))

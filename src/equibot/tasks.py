@@ -240,3 +240,8 @@ def _close() -> TaskSpec:
 @register_task("fold")
 def _fold() -> TaskSpec:
     return _mobile_task("fold", "fold", "ClothFoldingEnv")
+
+
+@register_task("cover")
+def _cover() -> TaskSpec:
+    return _mobile_task("cover", "cover", "ObjectCoveringEnv")
