@@ -91,6 +91,8 @@ def main() -> None:
     ap.add_argument("--holdout", type=int, default=10, help="extra demonstrations kept out of training")
     ap.add_argument("--holdout-windows", type=int, default=256, help="held-out windows scored per run")
     ap.add_argument("--jobs", type=int, default=2, help="demo/training/evaluation processes at a time")
+    ap.add_argument("--report-only", action="store_true",
+                    help="only pool the finished runs into the report (each task keeps the steps it was trained with)")
     args = ap.parse_args()
     os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -106,6 +108,8 @@ def main() -> None:
     data = {}
     for task in args.tasks:
         data[task] = work / f"{task}_demos.zarr"
+        if args.report_only:
+            continue
         t = time.perf_counter()
         sh(EQUIBOT + ["demos", "--task", task, "--num", str(max(args.demos) + args.holdout), "--out", str(data[task]),
                       "--workers", str(args.jobs)], log)
@@ -143,7 +147,7 @@ def main() -> None:
         return key, dt_train, dt_eval
 
     with ThreadPoolExecutor(args.jobs) as pool:
-        for key, dt_train, dt_eval in pool.map(train_and_evaluate, keys):
+        for key, dt_train, dt_eval in pool.map(train_and_evaluate, [] if args.report_only else keys):
             durations[name("train", key)] = durations.get(name("train", key), 0) + dt_train
             durations[name("eval", key)] = durations.get(name("eval", key), 0) + dt_eval
             save_run_info(info_path, info)
@@ -163,8 +167,10 @@ def main() -> None:
             for n in sorted(args.demos):
                 cell = aggregate({m: [runs[(task, m, n, s)] for s in args.seeds]}, ["original"])[m]["original"]
                 results[task][m][str(n)] = cell
-    title = (f"Data efficiency, Original setup: {args.steps} training steps, seeds {args.seeds}, "
-             f"{args.episodes} episodes per run")
+    steps = {task: sorted({json.loads((runs[k] / "train_config.json").read_text())["steps"] for k in keys if k[0] == task})
+             for task in args.tasks}
+    steps_text = "; ".join(f"{task} {'/'.join(map(str, st))} steps" for task, st in steps.items())
+    title = f"Data efficiency, Original setup: {steps_text}, seeds {args.seeds}, {args.episodes} episodes per run"
     notes = heldout_markdown(heldout, args) if heldout else ""
     if heldout:
         (out / "heldout_action_error.json").write_text(json.dumps(
