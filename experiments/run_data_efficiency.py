@@ -56,6 +56,25 @@ def heldout_error(run: Path, data: Path, episodes, num_windows: int) -> dict:
     return res
 
 
+def mean_action_error(run: Path, data: Path, train_episodes, episodes, num_windows: int) -> dict:
+    """The held-out error of always predicting the training demonstrations' mean action."""
+    from equibot.data.store import EpisodeStore
+    from equibot.evaluation.offline import ConstantActionPolicy, heldout_action_error
+    from equibot.evaluation.protocol import list_checkpoints
+    from equibot.policies import load_policy
+
+    store = EpisodeStore.open(data)
+    try:
+        actions = store.load(["action"])["action"]
+        ends = store.episode_ends
+    finally:
+        store.close()
+    stop = int(ends[max(train_episodes)])
+    config = load_policy(list_checkpoints(run)[-1]).config
+    return heldout_action_error(ConstantActionPolicy(config, actions[:stop].mean(0)), data, list(episodes),
+                                num_windows=num_windows, seed=0)
+
+
 def heldout_markdown(heldout: dict, args) -> str:
     """A table of the held-out action errors: one row per task x method, one column per size."""
     sizes = sorted(args.demos)
@@ -72,6 +91,33 @@ def heldout_markdown(heldout: dict, args) -> str:
             for n in sizes:
                 vals = [heldout[(task, m, n, s)]["fields"] for s in args.seeds]
                 cells.append(" / ".join(f"{sum(v[f]['mean'] for v in vals) / len(vals):.3f}" for f in fields))
+            lines.append(f"| {task} | {m} | " + " | ".join(cells) + " |")
+        if (task, "mean_action") in heldout:
+            ref = heldout[(task, "mean_action")]["fields"]
+            lines.append(f"| {task} | mean action of the {max(sizes)} training demos | "
+                         + " / ".join(f"{ref[f]['mean']:.3f}" for f in fields) + " |" + " |" * (len(sizes) - 1))
+    return "\n".join(lines) + "\n"
+
+
+def training_summary(run: Path) -> dict:
+    """Last-logged training numbers of a run: mean loss over its last 10 log lines, steps, wall time."""
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x.strip()]
+    lines = [x for x in lines if "loss" in x]
+    tail = lines[-10:]
+    return {"steps": int(lines[-1]["step"]), "final_loss": sum(x["loss"] for x in tail) / len(tail),
+            "minutes": (lines[-1]["time"] - lines[0]["time"]) / 60.0}
+
+
+def training_markdown(runs: dict, args) -> str:
+    sizes = sorted(args.demos)
+    lines = ["## Training (final loss: the mean of the last 10 logged losses; minutes of wall time)", "",
+             "| Task | Method | " + " | ".join(f"{n} demos" for n in sizes) + " |", "|---|---|" + "---|" * len(sizes)]
+    for task in args.tasks:
+        for m in args.methods:
+            cells = []
+            for n in sizes:
+                t = [training_summary(runs[(task, m, n, s)]) for s in args.seeds]
+                cells.append(" / ".join(f"{x['final_loss']:.3f} ({x['steps']} steps, {x['minutes']:.0f} min)" for x in t))
             lines.append(f"| {task} | {m} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -156,8 +202,13 @@ def main() -> None:
     from equibot.evaluation.report import write_data_efficiency_results
 
     t = time.perf_counter()
-    heldout = {k: heldout_error(runs[k], data[k[0]], range(max(args.demos), max(args.demos) + args.holdout),
-                                args.holdout_windows) for k in keys} if args.holdout else {}
+    holdout_eps = range(max(args.demos), max(args.demos) + args.holdout)
+    heldout = {k: heldout_error(runs[k], data[k[0]], holdout_eps, args.holdout_windows) for k in keys} if args.holdout else {}
+    if args.holdout:  # the reference: the best constant prediction
+        for task in args.tasks:
+            first = next(k for k in keys if k[0] == task)
+            heldout[(task, "mean_action")] = mean_action_error(runs[first], data[task], range(max(args.demos)),
+                                                               holdout_eps, args.holdout_windows)
     durations["heldout_error"] = time.perf_counter() - t
     results: dict = {}
     for task in args.tasks:
@@ -171,10 +222,10 @@ def main() -> None:
              for task in args.tasks}
     steps_text = "; ".join(f"{task} {'/'.join(map(str, st))} steps" for task, st in steps.items())
     title = f"Data efficiency, Original setup: {steps_text}, seeds {args.seeds}, {args.episodes} episodes per run"
-    notes = heldout_markdown(heldout, args) if heldout else ""
+    notes = (heldout_markdown(heldout, args) + "\n" if heldout else "") + training_markdown(runs, args)
     if heldout:
         (out / "heldout_action_error.json").write_text(json.dumps(
-            {f"{t}/{m}/n{n}/s{s}": v for (t, m, n, s), v in heldout.items()}, indent=1) + "\n")
+            {"/".join(f"{x}" for x in k): v for k, v in heldout.items()}, indent=1) + "\n")
     md = write_data_efficiency_results(results, out, title, notes=notes)
     durations["total_this_invocation"] = time.perf_counter() - t0
     save_run_info(info_path, info)

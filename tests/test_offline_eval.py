@@ -91,3 +91,14 @@ def test_subset_of_windows_is_seeded(store):
     a = heldout_action_error(policy, store, episodes=[0, 1, 2], num_windows=5, seed=1)
     b = heldout_action_error(policy, store, episodes=[0, 1, 2], num_windows=5, seed=1)
     assert a == b and a["windows"] == 5
+
+
+def test_constant_action_policy_is_a_valid_reference(store):
+    value = np.array([0.5, 0.1, -0.2, 0.3])
+    from equibot.evaluation.offline import ConstantActionPolicy
+
+    ref = ConstantActionPolicy(ConstantPolicy(value).config, value)
+    out = heldout_action_error(ref, store, episodes=[1, 2], num_windows=100, seed=3)
+    grip, vel = _expected(store, [1, 2], value)
+    assert out["fields"]["grip"]["mean"] == pytest.approx(grip.mean(), rel=1e-5)
+    assert out["fields"]["vel"]["mean"] == pytest.approx(vel.mean(), rel=1e-5)

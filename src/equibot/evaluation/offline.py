@@ -24,7 +24,28 @@ import torch
 
 from ..data.windows import WindowDataset
 
-__all__ = ["heldout_action_error"]
+__all__ = ["heldout_action_error", "ConstantActionPolicy"]
+
+
+class ConstantActionPolicy(torch.nn.Module):
+    """A reference for :func:`heldout_action_error`: predicts the same action at every step.
+
+    With the training demonstrations' mean action it is the best constant predictor (in squared
+    error), so a learned policy should beat it before its rollouts can be expected to work.
+
+    Args:
+        config: the compared policy's config (horizons, ``num_points``, ``action_layout``).
+        action: float [A], the action to predict.
+    """
+
+    def __init__(self, config, action):
+        super().__init__()
+        self.config = config
+        self.register_buffer("action", torch.as_tensor(action, dtype=torch.float32).reshape(-1))
+
+    def predict_action_chunk(self, obs, generator=None):
+        b = obs["pc"].shape[0]
+        return self.action.expand(b, int(self.config.pred_horizon), -1).clone()
 
 
 @torch.no_grad()

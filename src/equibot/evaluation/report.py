@@ -238,7 +238,7 @@ def write_data_efficiency_results(results: dict, out_dir: Path, title: str, note
         lines.append("")
     lines += ["Cells: success rate with its Wilson 95 % interval and the number of evaluation episodes "
               "(pooled over training seeds × checkpoints × episodes).", ""]
-    md = "\n".join(lines) + (notes.rstrip() + "\n" if notes else "")
+    md = "\n".join(lines) + ("\n" + notes.rstrip() + "\n" if notes else "")
     atomic_write_text(out_dir / "results.md", md)
 
     from matplotlib.backends.backend_agg import FigureCanvasAgg
