@@ -228,3 +228,24 @@ def test_rgb_render(can_env):
     finally:
         env.close()
     assert can_env.render() is None  # no render_mode: nothing rendered
+
+
+def test_an_object_out_of_view_is_observed_where_it_was_last_seen():
+    env = RobomimicEnv("can", num_points=None)
+    try:
+        obs, info = env.reset(seed=2)
+        assert info["occluded_objects"] == 0
+        can = _body_pos(env, "Can_main")
+        seen = obs["pc"][np.linalg.norm(obs["pc"][:, :2] - can[:2], axis=1) < 0.05]
+        assert len(seen) > 30
+        # take the can out of every camera's view (far below the floor) and hold it there
+        sim = env.suite_env.sim
+        adr = sim.model.get_joint_qpos_addr(env.suite_env.objects[env.suite_env.object_id].joints[0])[0]
+        sim.data.qpos[adr : adr + 3] = [0.0, 0.0, -5.0]
+        sim.forward()
+        obs, _, _, _, info = env.step(np.zeros(7))
+        assert info["occluded_objects"] == 1
+        near = obs["pc"][np.linalg.norm(obs["pc"][:, :2] - can[:2], axis=1) < 0.05]
+        np.testing.assert_array_equal(np.sort(near, axis=0), np.sort(seen, axis=0))
+    finally:
+        env.close()

@@ -24,8 +24,10 @@ Observation ``{"pc": float32 [M, 3], "state": float32 [13]}``, everything in the
   groups get the remainder), each group's share drawn with the env RNG from its visible pixels
   (without replacement when it has enough, with replacement otherwise). The even split keeps the
   small object dense: the can covers ~200 pixels at 240 x 320, the bin ~20x as many. Points
-  below the table top (``TASKS[task]["table_z"]``; the goal bin's legs) are dropped. An empty
-  group (object out of view or fully occluded) raises :class:`RuntimeError`.
+  below the table top (``TASKS[task]["table_z"]``; the goal bin's legs) are dropped. An object
+  that no pixel sees (the arm over the can, the nut inside the gripper, an object knocked out of
+  view) is observed where it was last seen (its last visible points) and ``info["occluded_objects"]``
+  counts such objects; at reset every object must be visible, or :class:`RuntimeError` is raised.
 - ``state``: laid out by :data:`ROBOMIMIC_STATE_LAYOUT` (``equibot.layouts.EEF_STATE``): the
   end-effector (grip site) position, the x and z columns of its rotation matrix, the gravity
   direction (0, 0, -1), and the gripper opening in [0, 1] (the two finger joints' separation,
@@ -246,6 +248,8 @@ class RobomimicEnv(gym.Env):
         )
         self._steps = 0
         self._has_reset = False
+        self._last_seen: list = []
+        self._occluded: list[int] = []
 
     # ------------------------------------------------------------------ model bookkeeping
     def _setup_model(self) -> None:
@@ -314,22 +318,27 @@ class RobomimicEnv(gym.Env):
         # the goal bin's legs reach the floor under the table: keep the table top and what is on it
         keep = pts[:, 2] >= TASKS[self.task]["table_z"] - 0.005
         pts, pix_group = pts[keep], pix_group[keep]
-        counts = np.bincount(pix_group, minlength=self._num_groups)
-        if counts.min() == 0:
-            empty = [list(TASKS[self.task]["bodies"][g]) for g in np.flatnonzero(counts == 0)]
-            raise RuntimeError(
-                f"the {self.task} object point cloud has no pixel of bodies {empty}: they are out of view "
-                f"of camera {self.camera!r} or fully occluded"
-            )
+        groups = [pts[pix_group == g] for g in range(self._num_groups)]
+        # An object can vanish from the camera's view mid-episode (the arm over the can, the nut
+        # in the gripper): it is then observed where it was last seen, as a depth camera's tracker
+        # would, rather than ending the episode. At reset every object must be visible.
+        self._occluded = [g for g in range(self._num_groups) if len(groups[g]) == 0]
+        for g in self._occluded:
+            if self._last_seen[g] is None:
+                raise RuntimeError(
+                    f"the {self.task} object point cloud has no pixel of bodies {list(TASKS[self.task]['bodies'][g])}: "
+                    f"they are out of view of camera {self.camera!r} or fully occluded"
+                )
+            groups[g] = self._last_seen[g]
+        for g in range(self._num_groups):
+            self._last_seen[g] = groups[g]
         if self.num_points is not None:
             share = np.full(self._num_groups, self.num_points // self._num_groups)
             share[: self.num_points % self._num_groups] += 1
-            picks = []
-            for g in range(self._num_groups):
-                members = np.flatnonzero(pix_group == g)
-                picks.append(self.np_random.choice(members, size=int(share[g]), replace=len(members) < share[g]))
-            pts = pts[np.concatenate(picks)]
-        return pts
+            groups = [
+                grp[self.np_random.choice(len(grp), size=int(k), replace=len(grp) < k)] for grp, k in zip(groups, share)
+            ]
+        return np.concatenate(groups)
 
     def _state(self) -> np.ndarray:
         data = self._suite_env.sim.data._data
@@ -359,7 +368,7 @@ class RobomimicEnv(gym.Env):
 
     def _info(self) -> dict[str, Any]:
         success = bool(self._suite_env._check_success())
-        return {"success": success, "score": 1.0 if success else 0.0}
+        return {"success": success, "score": 1.0 if success else 0.0, "occluded_objects": len(self._occluded)}
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -383,6 +392,7 @@ class RobomimicEnv(gym.Env):
         finally:
             np.random.set_state(saved)
         self._setup_model()
+        self._last_seen = [None] * self._num_groups
         self._steps = 0
         self._has_reset = True
         return self._obs(), self._info()
