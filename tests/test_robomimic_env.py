@@ -249,3 +249,17 @@ def test_an_object_out_of_view_is_observed_where_it_was_last_seen():
         np.testing.assert_array_equal(np.sort(near, axis=0), np.sort(seen, axis=0))
     finally:
         env.close()
+
+
+def test_one_pass_depth_and_segmentation_equal_the_renderers_two_passes(square_env):
+    from equibot.envs.mujoco_camera import render_depth_and_segmentation, render_depth_and_segmentation_two_pass
+
+    square_env.reset(seed=2)
+    square_env.step(np.array([0.3, -0.2, -0.4, 0.1, 0.0, 0.2, 1.0], dtype=np.float32))
+    data = square_env.suite_env.sim.data._data
+    depth, seg = render_depth_and_segmentation(square_env._renderer, data, square_env._cam_id)
+    depth2, seg2 = render_depth_and_segmentation_two_pass(square_env._renderer, data, square_env._cam_id)
+    assert depth.dtype == depth2.dtype == np.float32 and seg.shape == seg2.shape == depth.shape + (2,)
+    np.testing.assert_array_equal(depth, depth2)
+    np.testing.assert_array_equal(seg, seg2)
+    assert np.ptp(depth) > 0.1 and len(np.unique(seg[..., 0])) > 5  # a real scene, not a blank image

@@ -10,7 +10,8 @@ Observation ``{"pc": float32 [M, 3], "state": float32 [13]}``, everything in the
 (metres):
 
 - ``pc``: a segmented object point cloud. The scene is rendered from ``camera`` (default
-  ``agentview``) with :class:`mujoco.Renderer` as a depth image and a per-geom segmentation image;
+  ``agentview``) with :class:`mujoco.Renderer` as a depth image and a per-geom segmentation image
+  (both from one draw, :mod:`equibot.envs.mujoco_camera`);
   the pixels whose geom belongs to a target body (or one of its descendants) are unprojected to
   world coordinates with the camera's intrinsics (``model.cam_fovy``, the vertical field of view,
   square pixels) and extrinsics (``data.cam_xpos``, ``data.cam_xmat``; a MuJoCo camera looks along
@@ -89,6 +90,7 @@ import numpy as np
 from gymnasium import spaces
 
 from equibot.envs.actions import check_action
+from equibot.envs.mujoco_camera import render_depth_and_segmentation
 from equibot.envs.ood import SceneRandomization, SceneTransform, resolve_scene
 from equibot.layouts import EEF_STATE, EEF_VELOCITY_ACTION
 
@@ -297,15 +299,7 @@ class RobomimicEnv(gym.Env):
     def _render_pc(self) -> np.ndarray:
         model = self._suite_env.sim.model._model
         data = self._suite_env.sim.data._data
-        r = self._renderer
-        r.enable_depth_rendering()
-        r.update_scene(data, camera=self._cam_id)
-        depth = r.render().copy()
-        r.disable_depth_rendering()
-        r.enable_segmentation_rendering()
-        r.update_scene(data, camera=self._cam_id)
-        seg = r.render()
-        r.disable_segmentation_rendering()
+        depth, seg = render_depth_and_segmentation(self._renderer, data, self._cam_id)
         obj_id, obj_type = seg[..., 0], seg[..., 1]
         is_geom = (obj_type == _MJOBJ_GEOM) & (obj_id >= 0)
         group = np.full(obj_id.shape, -1, dtype=np.int64)
