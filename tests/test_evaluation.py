@@ -17,7 +17,7 @@ from PIL import Image
 
 from equibot.envs.pusht import PushTEnv
 from equibot.evaluation.protocol import aggregate, evaluate_run
-from equibot.evaluation.report import write_data_efficiency_results, write_results
+from equibot.evaluation.report import write_data_efficiency_results, write_results, write_task_grid_figure
 from equibot.evaluation.rollout import evaluate
 from equibot.evaluation.stats import summarize, wilson_interval
 from equibot.tasks import METHODS, build_policy, get_task
@@ -228,6 +228,21 @@ def test_write_results(tmp_path):
         assert im.format == "PNG" and im.size[0] > 100
     with pytest.raises(ValueError, match="summarize"):
         write_results({"dp": {"original": {"mean": 1.0}}}, tmp_path / "bad", title="x")
+
+
+def test_write_task_grid_figure(tmp_path):
+    path = tmp_path / "fig4.png"
+    write_task_grid_figure({"fold": _cells(), "close": {"dp": _cells()["dp"]}}, path, title="mobile")
+    with Image.open(path) as im:
+        assert im.format == "PNG" and im.size[0] > im.size[1]  # two panels side by side
+    one = tmp_path / "one.png"
+    write_task_grid_figure({"fold": _cells()}, one)
+    with Image.open(one) as a, Image.open(path) as b:
+        assert b.size[0] > 1.5 * a.size[0]
+    with pytest.raises(ValueError, match="empty"):
+        write_task_grid_figure({}, tmp_path / "none.png")
+    with pytest.raises(ValueError, match="summarize"):
+        write_task_grid_figure({"fold": {"dp": {"original": {"mean": 1.0}}}}, tmp_path / "bad.png")
 
 
 def test_write_data_efficiency_results(tmp_path):

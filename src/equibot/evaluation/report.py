@@ -20,6 +20,7 @@ from ..io import atomic_target, atomic_write_text
 __all__ = [
     "write_results",
     "write_data_efficiency_results",
+    "write_task_grid_figure",
     "method_display_name",
     "setup_display_name",
     "order_setups",
@@ -113,14 +114,8 @@ def _markdown(results: dict, methods: list[str], setups: list[str], title: str, 
     return "\n".join(lines)
 
 
-def _plot(results: dict, methods: list[str], setups: list[str], title: str, path: Path) -> None:
-    # The Agg canvas directly: no pyplot, no global backend switch, works headless.
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(max(4.0, 1.3 * len(setups) + 1.5), 3.4), dpi=150)
-    FigureCanvasAgg(fig)
-    ax = fig.add_subplot(1, 1, 1)
+def _draw_bars(ax, results: dict, methods: list[str], setups: list[str], title: str) -> None:
+    """One task's bars on ``ax``: a group per setup, a bar (mean, std whisker) per method."""
     width = 0.8 / max(1, len(methods))
     extra = iter(_EXTRA_COLORS * 4)
     for i, m in enumerate(methods):
@@ -136,14 +131,60 @@ def _plot(results: dict, methods: list[str], setups: list[str], title: str, path
                error_kw={"elinewidth": 0.8, "ecolor": "#333333"})
     ax.set_xticks(range(len(setups)))
     ax.set_xticklabels([setup_display_name(s) for s in setups])
-    ax.set_ylabel("score")
     ax.set_ylim(0.0, max(1.05, ax.get_ylim()[1]))
     ax.set_title(title)
     ax.spines[["top", "right"]].set_visible(False)
-    ax.legend(frameon=False, fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+
+
+def _new_figure(width: float, height: float):
+    # The Agg canvas directly: no pyplot, no global backend switch, works headless.
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(width, height), dpi=150)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save_figure(fig, path: Path) -> None:
     fig.tight_layout()
     with atomic_target(path, suffix=".png") as tmp:
         fig.savefig(tmp, format="png", bbox_inches="tight")
+
+
+def _plot(results: dict, methods: list[str], setups: list[str], title: str, path: Path) -> None:
+    fig = _new_figure(max(4.0, 1.3 * len(setups) + 1.5), 3.4)
+    ax = fig.add_subplot(1, 1, 1)
+    _draw_bars(ax, results, methods, setups, title)
+    ax.set_ylabel("score")
+    ax.legend(frameon=False, fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    _save_figure(fig, path)
+
+
+def write_task_grid_figure(task_results: dict, path: Path, title: str = "") -> None:
+    """One panel per task, side by side, like the paper's Fig. 4 (``results.png`` of each task, combined).
+
+    Args:
+        task_results: ``{task: {method: {setup: cell}}}``, each value as :func:`write_results` takes it
+            (e.g. the tasks' ``results.json`` files read back).
+        path: the PNG, written atomically.
+        title: the figure's super-title.
+    """
+    if not task_results:
+        raise ValueError("task_results is empty: pass {task: {method: {setup: cell}}}")
+    for results in task_results.values():
+        _check(results)
+    methods = order_methods({m for r in task_results.values() for m in r})
+    setups = order_setups({s for r in task_results.values() for row in r.values() for s in row})
+    fig = _new_figure(max(4.0, 1.3 * len(setups) + 0.5) * len(task_results), 3.4)
+    axes = [fig.add_subplot(1, len(task_results), i + 1) for i in range(len(task_results))]
+    for ax, (task, results) in zip(axes, task_results.items()):
+        _draw_bars(ax, {m: results.get(m, {}) for m in methods}, methods, setups, task)
+    axes[0].set_ylabel("score")
+    axes[-1].legend(frameon=False, fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    if title:
+        fig.suptitle(title, fontsize=10)
+    _save_figure(fig, path)
 
 
 def _jsonable(x: Any) -> Any:
@@ -241,12 +282,8 @@ def write_data_efficiency_results(results: dict, out_dir: Path, title: str, note
     md = "\n".join(lines) + ("\n" + notes.rstrip() + "\n" if notes else "")
     atomic_write_text(out_dir / "results.md", md)
 
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
     tasks = list(results)
-    fig = Figure(figsize=(3.4 * len(tasks) + 1.2, 3.2), dpi=150)
-    FigureCanvasAgg(fig)
+    fig = _new_figure(3.4 * len(tasks) + 1.2, 3.2)
     extra = iter(_EXTRA_COLORS * 4)
     for i, task in enumerate(tasks):
         ax = fig.add_subplot(1, len(tasks), i + 1)
@@ -267,7 +304,5 @@ def write_data_efficiency_results(results: dict, out_dir: Path, title: str, note
         ax.spines[["top", "right"]].set_visible(False)
     fig.axes[-1].legend(frameon=False, fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))
     fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    with atomic_target(out_dir / "results.png", suffix=".png") as tmp:
-        fig.savefig(tmp, format="png", bbox_inches="tight")
+    _save_figure(fig, out_dir / "results.png")
     return md
