@@ -25,6 +25,16 @@ def sh(cmd: list[str], log: Path) -> None:
         raise SystemExit(f"command failed ({proc.returncode}): {' '.join(cmd)}; see {log}")
 
 
+def train_overrides(args) -> list[str]:
+    """``equibot train`` options for the ``--batch-size`` / ``--lr`` given to an experiment script (none: the task's)."""
+    out = []
+    if getattr(args, "batch_size", None):
+        out += ["--batch-size", str(args.batch_size)]
+    if getattr(args, "lr", None):
+        out += ["--lr", str(args.lr)]
+    return out
+
+
 def load_run_info(path: Path, settings: dict) -> dict:
     """``run_info.json`` (the earlier invocations' durations kept) updated with this invocation."""
     info = json.loads(path.read_text()) if path.exists() else {}

@@ -21,7 +21,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from _runner import EQUIBOT, load_run_info, save_run_info, sh
+from _runner import EQUIBOT, load_run_info, save_run_info, sh, train_overrides
 
 
 def main() -> None:
@@ -33,6 +33,8 @@ def main() -> None:
     ap.add_argument("--setups", nargs="+", default=["original", "R", "S", "P", "RSP"])
     ap.add_argument("--demos", type=int, default=200)
     ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--batch-size", type=int, default=None, help="default: the task's")
+    ap.add_argument("--lr", type=float, default=None, help="peak learning rate (default: the task's)")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--checkpoints", type=int, default=1)
@@ -60,7 +62,7 @@ def main() -> None:
         run = runs[key]
         t = time.perf_counter()
         sh(exe + ["train", "--task", args.task, "--method", m, "--data", str(data), "--run", str(run), "--seed", str(s),
-                  "--steps", str(args.steps), "--resume"], log)
+                  "--steps", str(args.steps), "--resume", *train_overrides(args)], log)
         return key, time.perf_counter() - t
 
     def evaluate(key):
