@@ -1,0 +1,70 @@
+"""Reference numbers behind experiments/mobile/README.md, from the evaluated runs.
+
+* ``do_nothing``: per task and setup, the final reward of a policy whose arms stand still
+  (zero velocities, grippers open) through the evaluation's own rollout code, on the same fixed
+  episode seeds (100000 ...). A learned policy has to beat it before its score means anything:
+  flaps, cloth and box start where the scene puts them, not at zero reward.
+* ``episode_difference_vs_original``: per run and setup, the mean |score(setup) − score(original)|
+  over episodes with the same seed.
+
+    python experiments/mobile/analysis.py --work runs/exp_mobile --out experiments/mobile/analysis.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from equibot.evaluation.offline import ConstantActionPolicy
+from equibot.evaluation.protocol import list_checkpoints
+from equibot.evaluation.rollout import evaluate
+from equibot.io import atomic_write_text
+from equibot.policies import load_policy
+from equibot.tasks import get_task
+
+SETUPS = ("original", "R", "S", "P", "RSP")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--work", type=Path, default=Path("runs/exp_mobile"), help="run_ood.py's --work of each task, one folder per task")
+    ap.add_argument("--out", type=Path, default=Path("experiments/mobile/analysis.json"))
+    ap.add_argument("--tasks", nargs="+", default=["fold", "cover", "close"])
+    ap.add_argument("--episodes", type=int, default=2, help="the evaluation's episodes per setup")
+    args = ap.parse_args()
+    out = json.loads(args.out.read_text()) if args.out.exists() else {}  # resumable: finished cells are kept
+    seeds = list(range(100_000, 100_000 + args.episodes))
+    for task_name in args.tasks:
+        runs = sorted(p for p in (args.work / task_name).glob("*_s*") if (p / "eval" / "original.json").exists())
+        if not runs:
+            print(f"{task_name}: no evaluated runs under {args.work / task_name}, skipped")
+            continue
+        task = get_task(task_name)
+        config = load_policy(list_checkpoints(runs[0])[-1]).config
+        still = ConstantActionPolicy(config, np.zeros(config.action_layout.size, dtype=np.float32))
+        ref = out.setdefault("do_nothing", {}).setdefault(task_name, {})
+        for setup in SETUPS:
+            if setup in ref and ref[setup]["n"] == len(seeds):
+                continue
+            eps = evaluate(still, task, setup, seeds, num_workers=1, desc=f"{task_name} do-nothing {setup}")
+            scores = [e["score"] for e in eps]
+            ref[setup] = {"mean": float(np.mean(scores)), "std": float(np.std(scores)), "n": len(scores), "scores": scores}
+            atomic_write_text(args.out, json.dumps(out, indent=2) + "\n")
+        for run in runs:
+            base = {e["seed"]: e["score"] for e in json.loads((run / "eval" / "original.json").read_text())["episodes"]}
+            for setup in SETUPS[1:]:
+                path = run / "eval" / f"{setup}.json"
+                if path.exists():
+                    eps = json.loads(path.read_text())["episodes"]
+                    diff = [abs(e["score"] - base[e["seed"]]) for e in eps]
+                    out.setdefault("episode_difference_vs_original", {}).setdefault(task_name, {}).setdefault(
+                        run.name, {})[setup] = float(np.mean(diff))
+        atomic_write_text(args.out, json.dumps(out, indent=2) + "\n")
+    print(json.dumps({k: v for k, v in out.items() if k == "do_nothing"}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
