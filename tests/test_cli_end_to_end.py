@@ -29,6 +29,13 @@ def test_demos_are_resumable(demos):
     seeds = store.load(["episode_seed"])["episode_seed"]
     assert len(np.unique(seeds)) == 4
     assert store.generator["task"] == "pusht"
+    store.close()
+    # a complete store is left as it is, also when fewer episodes are asked for
+    for num in ("4", "2"):
+        main(["demos", "--task", "pusht", "--num", num, "--out", str(demos), "--workers", "1"])
+        store = EpisodeStore.open(demos)
+        assert store.num_episodes == 4
+        store.close()
 
 
 @pytest.mark.parametrize("method", ["equibot", "dp_aug"])

@@ -7,7 +7,8 @@
 * ``episode_difference_vs_original``: per run and setup, the mean |score(setup) − score(original)|
   over episodes with the same seed.
 
-    python experiments/mobile/analysis.py --work runs/exp_mobile --out experiments/mobile/analysis.json
+    python experiments/mobile/analysis.py --work runs/exp_mobile --out experiments/mobile/analysis.json \
+        [--dir close=runs/exp_mobile/close_lr1e-3]
 """
 
 from __future__ import annotations
@@ -30,17 +31,25 @@ SETUPS = ("original", "R", "S", "P", "RSP")
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--work", type=Path, default=Path("runs/exp_mobile"), help="run_ood.py's --work of each task, one folder per task")
+    ap.add_argument("--work", type=Path, default=Path("runs/exp_mobile"), help="holds run_ood.py's --work of each task, <work>/<task>")
+    ap.add_argument("--dir", action="append", default=[], metavar="TASK=PATH",
+                    help="a task whose run_ood.py --work is elsewhere, e.g. close=runs/exp_mobile/close_lr1e-3")
     ap.add_argument("--out", type=Path, default=Path("experiments/mobile/analysis.json"))
     ap.add_argument("--tasks", nargs="+", default=["fold", "cover", "close"])
     ap.add_argument("--episodes", type=int, default=2, help="the evaluation's episodes per setup")
     args = ap.parse_args()
     out = json.loads(args.out.read_text()) if args.out.exists() else {}  # resumable: finished cells are kept
     seeds = list(range(100_000, 100_000 + args.episodes))
+    dirs = {t: args.work / t for t in args.tasks}
+    for item in args.dir:
+        task_name, sep, path = item.partition("=")
+        if not sep or task_name not in dirs:
+            raise SystemExit(f"--dir {item!r}: expected TASK=PATH with TASK one of {args.tasks}")
+        dirs[task_name] = Path(path)
     for task_name in args.tasks:
-        runs = sorted(p for p in (args.work / task_name).glob("*_s*") if (p / "eval" / "original.json").exists())
+        runs = sorted(p for p in dirs[task_name].glob("*_s*") if (p / "eval" / "original.json").exists())
         if not runs:
-            print(f"{task_name}: no evaluated runs under {args.work / task_name}, skipped")
+            print(f"{task_name}: no evaluated runs under {dirs[task_name]}, skipped")
             continue
         task = get_task(task_name)
         config = load_policy(list_checkpoints(runs[0])[-1]).config
@@ -53,6 +62,7 @@ def main() -> None:
             scores = [e["score"] for e in eps]
             ref[setup] = {"mean": float(np.mean(scores)), "std": float(np.std(scores)), "n": len(scores), "scores": scores}
             atomic_write_text(args.out, json.dumps(out, indent=2) + "\n")
+        out.setdefault("episode_difference_vs_original", {})[task_name] = {}  # recomputed from these runs
         for run in runs:
             base = {e["seed"]: e["score"] for e in json.loads((run / "eval" / "original.json").read_text())["episodes"]}
             for setup in SETUPS[1:]:

@@ -70,6 +70,9 @@ def generate_demos(task_name: str, num: int, out: Path, workers: int = 2, seed_s
     max_attempts = max_attempts or 3 * num + 10
     attempts = kept = 0
     t0 = time.perf_counter()
+    if done >= num:  # already complete: start no worker (an extra attempt would append one more episode)
+        store.close()
+        return {"episodes": done, "attempts": 0, "kept": 0, "seconds": time.perf_counter() - t0}
     bar = tqdm(total=num, initial=done, desc=f"demos {task_name}", disable=not progress, dynamic_ncols=True)
     try:
         with mp.get_context("spawn").Pool(max(1, workers)) as pool:
