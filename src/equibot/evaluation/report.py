@@ -176,7 +176,7 @@ def write_task_grid_figure(task_results: dict, path: Path, title: str = "") -> N
         _check(results)
     methods = order_methods({m for r in task_results.values() for m in r})
     setups = order_setups({s for r in task_results.values() for row in r.values() for s in row})
-    fig = _new_figure(max(4.0, 1.3 * len(setups) + 0.5) * len(task_results), 3.4)
+    fig = _new_figure(max(3.5, 0.9 * len(setups) + 0.6) * len(task_results), 3.2)
     axes = [fig.add_subplot(1, len(task_results), i + 1) for i in range(len(task_results))]
     for ax, (task, results) in zip(axes, task_results.items()):
         _draw_bars(ax, {m: results.get(m, {}) for m in methods}, methods, setups, task)
