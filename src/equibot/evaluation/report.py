@@ -288,15 +288,19 @@ def write_data_efficiency_results(results: dict, out_dir: Path, title: str, note
     for i, task in enumerate(tasks):
         ax = fig.add_subplot(1, len(tasks), i + 1)
         by_method = results[task]
-        for m in order_methods(by_method):
+        methods = order_methods(by_method)
+        counts = [int(k) for k in _demo_counts(by_method)]
+        # methods side by side around each count (1.5 % of the range apart) so equal values stay visible
+        dodge = 0.015 * (max(counts) - min(counts) or max(counts))
+        for j, m in enumerate(methods):
             ks = sorted(by_method[m], key=int)
-            xs = [int(k) for k in ks]
+            xs = [int(k) + (j - (len(methods) - 1) / 2) * dodge for k in ks]
             ys = [100 * by_method[m][k]["success_rate"] for k in ks]
             ci = [by_method[m][k].get("success_ci95", (y / 100, y / 100)) for k, y in zip(ks, ys)]
             yerr = [[y - 100 * lo for y, (lo, _) in zip(ys, ci)], [100 * hi - y for y, (_, hi) in zip(ys, ci)]]
             ax.errorbar(xs, ys, yerr=yerr, marker="o", capsize=3, color=METHOD_COLORS.get(m) or next(extra),
                         label=method_display_name(m))
-        ax.set_xticks(sorted({int(k) for k in _demo_counts(by_method)}))
+        ax.set_xticks(counts)
         ax.set_xlabel("demonstrations")
         ax.set_ylabel("success rate (%)")
         ax.set_ylim(-5, 105)
