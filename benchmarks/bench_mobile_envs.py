@@ -13,6 +13,7 @@ import datetime
 import os
 import platform
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -20,6 +21,7 @@ from equibot.envs.mobile.close import BoxClosingEnv
 from equibot.envs.mobile.cover import ObjectCoveringEnv
 from equibot.envs.mobile.fold import ClothFoldingEnv
 from equibot.experts.mobile import generate_episode
+from equibot.io import atomic_write_text
 
 TASKS = {"close": BoxClosingEnv, "cover": ObjectCoveringEnv, "fold": ClothFoldingEnv}
 
@@ -88,8 +90,7 @@ def main() -> None:
         ]
     )
     if args.out != "-":
-        with open(args.out, "w") as f:
-            f.write(text)
+        atomic_write_text(Path(args.out), text)
     print(text)
 
 

@@ -16,6 +16,7 @@ import os
 import platform
 import statistics
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -24,6 +25,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from equibot.envs.mujoco_camera import render_depth_and_segmentation, render_depth_and_segmentation_two_pass  # noqa: E402
 from equibot.envs.robomimic import TASKS, RobomimicEnv  # noqa: E402
 from equibot.experts.robomimic import generate_episode  # noqa: E402
+from equibot.io import atomic_write_text  # noqa: E402
 
 
 def _median_time(fn, n: int) -> float:
@@ -95,8 +97,7 @@ def main() -> None:
         "",
     ])
     if args.out != "-":
-        with open(args.out, "w") as f:
-            f.write(text)
+        atomic_write_text(Path(args.out), text)
     print(text)
 
 

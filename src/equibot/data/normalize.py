@@ -109,7 +109,7 @@ def fit_equibot(
             lie in the unit ball that clipping assumes *for a frame whose cloud has the mean radius*;
             ``"mean"`` uses the mean norm (the paper's wording). The canonical frame divides by each
             frame's own radius, so frames with a smaller cloud than the mean have canonical actions
-            beyond the unit ball: 28 % of the frames of the scripted Can demonstrations (up to norm
+            beyond the unit ball: 27 % of the frames of the scripted Can demonstrations (up to norm
             1.8) and 17 % of Square's (up to 3.4). Sampling with ``per_vector_norm`` clipping at 1
             pulls those back; on an undertrained Can policy this still predicted the demonstrations
             better than clipping at 2 or not clipping (experiments/robomimic/README.md).
