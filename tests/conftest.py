@@ -2,11 +2,17 @@
 
 from __future__ import annotations
 
-import numpy as np
-import pytest
-import torch
+import os
 
-from equibot.geometry import SIM3
+# mujoco picks its GL backend when first imported, and the robomimic test modules import robosuite
+# (hence mujoco) at collection time: headless offscreen rendering must be chosen before that.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+import torch  # noqa: E402
+
+from equibot.geometry import SIM3  # noqa: E402
 
 torch.set_num_threads(min(2, torch.get_num_threads()))
 

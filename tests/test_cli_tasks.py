@@ -19,10 +19,9 @@ SIMULATOR = {"close": "pybullet", "fold": "pybullet", "can": "robosuite", "squar
 
 @pytest.mark.slow
 @pytest.mark.parametrize("task", ["close", "can"])  # fold and cover: a cloth step costs ~0.6 s
-def test_task_demos_train_eval(task, tmp_path, monkeypatch):
+def test_task_demos_train_eval(task, tmp_path):
     if importlib.util.find_spec(SIMULATOR[task]) is None:
         pytest.skip(f"{SIMULATOR[task]} is not installed")
-    monkeypatch.setenv("MUJOCO_GL", "egl")
     data = tmp_path / "demos.zarr"
     main(["demos", "--task", task, "--num", "1", "--out", str(data), "--workers", "1"])
     run = tmp_path / "run"

@@ -1,12 +1,9 @@
 """Robomimic Can / Square env (robosuite). Skipped where robosuite is not installed."""
 
-import os
-
 import numpy as np
 import pytest
 
-pytest.importorskip("robosuite")
-os.environ.setdefault("MUJOCO_GL", "egl")
+pytest.importorskip("robosuite")  # MUJOCO_GL: see conftest.py
 
 from equibot.envs.robomimic import (  # noqa: E402
     ROBOMIMIC_ACTION_LAYOUT,
