@@ -126,14 +126,23 @@ def test_knn_needs_k_points():
 def test_edge_layer_matches_generic_composition_with_gradients():
     from equibot.nn.vn import edge_lin_act_mean
 
-    layer = VecLinNormAct(3, 16, F.relu).double()
-    feats = torch.randn(2, 10, 5, 3, 3, dtype=torch.float64, requires_grad=True)  # [B, N, k, C, 3]
-    fast = edge_lin_act_mean(feats, layer)  # [B, N, C, 3]
-    slow = layer(feats.permute(0, 3, 4, 1, 2))[0].mean(-1).permute(0, 3, 1, 2)
-    assert rel_err(fast, slow) < 1e-12
-    params = [feats, *layer.parameters()]
-    for a, b in zip(torch.autograd.grad(fast.sum(), params), torch.autograd.grad(slow.sum(), params)):
-        assert rel_err(a, b) < 1e-10
+    for act in (F.relu, F.mish):
+        layer = VecLinNormAct(3, 16, act).double()
+        feats = torch.randn(2, 10, 5, 3, 3, dtype=torch.float64, requires_grad=True)  # [B, N, k, C, 3]
+        slow = layer(feats.permute(0, 3, 4, 1, 2))[0].mean(-1).permute(0, 3, 1, 2)
+        params = [feats, *layer.parameters()]
+        weight = torch.randn_like(slow)  # a non-uniform output gradient
+        slow_grads = torch.autograd.grad((slow * weight).sum(), params)
+        for chunk_rows in (3, 256):  # several chunks with a ragged last one, and a single chunk
+            fast = edge_lin_act_mean(feats, layer, chunk_rows=chunk_rows)  # [B, N, C, 3]
+            assert rel_err(fast, slow) < 1e-12
+            fast_grads = torch.autograd.grad((fast * weight).sum(), params)
+            for a, b in zip(fast_grads, slow_grads):
+                assert rel_err(a, b) < 1e-10
+        # without a gradient for the input (training: the cloud is data), the parameters' still match
+        fast = edge_lin_act_mean(feats.detach(), layer, chunk_rows=7)
+        for a, b in zip(torch.autograd.grad((fast * weight).sum(), params[1:]), slow_grads[1:]):
+            assert rel_err(a, b) < 1e-10
 
 
 def test_pooled_global_layer_matches_concatenation():

@@ -224,44 +224,122 @@ class VecLinNormAct(nn.Module):
         return out, s_out
 
 
-class _EdgeCoefficient(torch.autograd.Function):
+def _act_with_derivative(act: Callable[[torch.Tensor], torch.Tensor], p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(act(p), act'(p))``; closed form for ReLU (the encoder's), autograd for anything else."""
+    if act is F.relu:
+        return p.clamp_min(0), (p > 0).to(p.dtype)
+    with torch.enable_grad():
+        p_ = p.detach().requires_grad_(True)
+        y = act(p_)
+        (dact,) = torch.autograd.grad(y, p_, torch.ones_like(y))
+    return y.detach(), dact
+
+
+def _edge_coefficient(qk: torch.Tensor, nk: torch.Tensor, act, with_grad: bool = False):
     """coef = (act(p) - p) / n with n = max(sqrt(nk), eps) and p = qk / n, elementwise.
 
-    ``nk`` = |k|² and ``qk`` = <q, k> per edge and channel. Written with its own backward (two
-    saved tensors, a handful of elementwise ops) because autograd's version of these six ops
-    dominates the encoder's backward pass on the [B, N, k, C] edge tensors.
-    d coef / d qk = a' / n², d coef / d nk = -(a' p + a) / (2 n³) (0 where n is clamped),
-    with a = act(p) - p and a' = act'(p) - 1.
+    ``nk`` = |k|² and ``qk`` = <q, k> per edge and channel. With ``with_grad`` also returns the
+    partial derivatives (d coef/d qk, d coef/d nk) = (a'/n², -(a' p + a)/(2 n³)), with a = act(p) - p
+    and a' = act'(p) - 1, and d/d nk = 0 where n is clamped.
+    """
+    n = nk.clamp_min(0).sqrt_().clamp_min_(NORM_EPS)
+    inv = n.reciprocal()
+    p = qk * inv
+    y, dact = _act_with_derivative(act, p)
+    a = y.sub_(p)
+    coef = a * inv
+    if not with_grad:
+        return coef, None, None
+    a_prime = dact.sub_(1)
+    inv2 = inv * inv
+    d_qk = a_prime * inv2
+    d_nk = a_prime.mul_(p).add_(a).mul_(inv2).mul_(inv).mul_(-0.5)
+    d_nk.masked_fill_(nk <= NORM_EPS * NORM_EPS, 0.0)
+    return coef, d_qk, d_nk
+
+
+# Rows (point x frame pairs) per chunk of the fused edge layer: its [rows, k, 3, C_out] temporaries
+# (about 1 MB at k = 8, C_out = 32, fp32) stay in the core's cache, and nothing of the edge tensor's
+# size is kept for backward.
+EDGE_CHUNK_ROWS = 256
+
+
+class _EdgeLinActMean(torch.autograd.Function):
+    """The fused edge layer of :func:`edge_lin_act_mean`, processed in chunks of rows.
+
+    Inputs: ``feats`` [R, k, Ci, 3], ``w`` [Co, Ci], ``v`` [Co, Ci], ``wv``/``vv`` [Co, Ci*Ci] (the
+    pair forms of ``w``/``v``, computed by the caller so that autograd maps their gradients back to
+    w and v). Output [R, 3, Co]. Only ``feats`` is saved; the backward recomputes each chunk's
+    Gram matrices, coefficients and direction vectors k_c = V F (a chunk of [rows, k, 3, Co]).
+
+    Per row, with F_j [Ci, 3] the neighbours' features, G_j = F_j F_jᵀ, coef_jc from
+    qk_jc = <wv_c, G_j>, nk_jc = <vv_c, G_j>, and the output gradient g [3, Co]:
+    out = mean_j F_jᵀ wᵀ + (1/k) Σ_j coef_j ⊙ (F_jᵀ vᵀ);
+    d coef_jc = (1/k) <g_c, (V F_j)_c>, dv += (1/k) Σ_j (coef_j ⊙ g)ᵀ F_jᵀ,
+    dw += gᵀ mean_j F_jᵀ, d wv += Σ_j d qk_j G_j, d vv += Σ_j d nk_j G_j, and d F_j collects the
+    three paths (mean, direction vectors, Gram matrix).
     """
 
     @staticmethod
-    def forward(ctx, qk, nk, act):
-        n = nk.clamp_min(0).sqrt_().clamp_min_(NORM_EPS)
-        p = qk / n
-        ctx.save_for_backward(qk, nk)
+    def forward(ctx, feats, w, v, wv, vv, act, chunk_rows):
+        rows, k, ci, _ = feats.shape
+        co = w.shape[0]
+        out = feats.new_empty(rows, 3, co)
+        for s in range(0, rows, chunk_rows):
+            f = feats[s : s + chunk_rows]
+            r = f.shape[0]
+            ft = f.transpose(-1, -2)  # [r, k, 3, Ci]
+            gram = (f @ ft).reshape(r * k, ci * ci)
+            coef, _, _ = _edge_coefficient(gram @ wv.T, gram @ vv.T, act)  # [r*k, Co]
+            kvec = (ft.reshape(r * k * 3, ci) @ v.T).view(r, k, 3, co)  # direction vectors V F_j
+            second = (kvec * coef.view(r, k, 1, co)).sum(1).div_(k)  # [r, 3, Co]
+            torch.addmm(second.view(r * 3, co), ft.mean(1).reshape(r * 3, ci), w.T, out=out[s : s + r].view(r * 3, co))
+        ctx.save_for_backward(feats, w, v, wv, vv)
         ctx.act = act
-        return (act(p) - p).div_(n)
+        ctx.chunk_rows = chunk_rows
+        return out
 
     @staticmethod
     def backward(ctx, grad):
-        qk, nk = ctx.saved_tensors
-        n = nk.clamp_min(0).sqrt_().clamp_min_(NORM_EPS)
-        inv = n.reciprocal()
-        p = qk * inv
-        with torch.enable_grad():
-            p_ = p.detach().requires_grad_(True)
-            y = ctx.act(p_)
-            (dact,) = torch.autograd.grad(y, p_, torch.ones_like(y))
-        a = y.detach().sub_(p)
-        a_prime = dact.sub_(1)
-        g = grad * inv * inv  # grad / n²
-        grad_qk = g * a_prime
-        grad_nk = (a_prime.mul_(p).add_(a)).mul_(g).mul_(inv).mul_(-0.5)
-        grad_nk = torch.where(nk > NORM_EPS * NORM_EPS, grad_nk, torch.zeros_like(grad_nk))
-        return grad_qk, grad_nk, None
+        feats, w, v, wv, vv = ctx.saved_tensors
+        act, chunk_rows = ctx.act, ctx.chunk_rows
+        rows, k, ci, _ = feats.shape
+        co = w.shape[0]
+        need_feats = ctx.needs_input_grad[0]
+        grad = grad.contiguous()
+        d_w = torch.zeros_like(w)
+        d_v = torch.zeros_like(v)
+        d_wv = torch.zeros_like(wv)
+        d_vv = torch.zeros_like(vv)
+        d_feats = torch.empty_like(feats) if need_feats else None
+        for s in range(0, rows, chunk_rows):
+            f = feats[s : s + chunk_rows]
+            g = grad[s : s + chunk_rows]  # [r, 3, Co]
+            r = f.shape[0]
+            ft = f.transpose(-1, -2)  # [r, k, 3, Ci]
+            gram = (f @ ft).reshape(r * k, ci * ci)
+            coef, dc_dqk, dc_dnk = _edge_coefficient(gram @ wv.T, gram @ vv.T, act, with_grad=True)
+            kvec = (ft.reshape(r * k * 3, ci) @ v.T).view(r, k, 3, co)
+            g_k = g.unsqueeze(1).div(k)  # [r, 1, 3, Co], the mean's 1/k folded in
+            d_coef = (kvec * g_k).sum(2).view(r * k, co)
+            d_kvec = coef.view(r, k, 1, co) * g_k  # [r, k, 3, Co]
+            d_v.addmm_(d_kvec.reshape(r * k * 3, co).T, ft.reshape(r * k * 3, ci))
+            mean_ft = ft.mean(1).reshape(r * 3, ci)
+            d_w.addmm_(g.reshape(r * 3, co).T, mean_ft)
+            d_qk = d_coef * dc_dqk
+            d_nk = d_coef.mul_(dc_dnk)
+            d_wv.addmm_(d_qk.T, gram)
+            d_vv.addmm_(d_nk.T, gram)
+            if need_feats:
+                d_gram = (d_qk @ wv).addmm_(d_nk, vv).view(r, k, ci, ci)
+                d_ft = (d_kvec.reshape(r * k * 3, co) @ v).view(r, k, 3, ci)
+                d_ft += (g.reshape(r * 3, co) @ w).view(r, 1, 3, ci).div(k)
+                d_f = d_ft.transpose(-1, -2) + (d_gram + d_gram.transpose(-1, -2)) @ f
+                d_feats[s : s + r] = d_f
+        return d_feats, d_w, d_v, d_wv, d_vv, None, None
 
 
-def edge_lin_act_mean(feats: torch.Tensor, layer: "VecLinNormAct") -> torch.Tensor:
+def edge_lin_act_mean(feats: torch.Tensor, layer: "VecLinNormAct", chunk_rows: int = EDGE_CHUNK_ROWS) -> torch.Tensor:
     """``layer`` applied to every edge, then the mean over the neighbours, computed without
     materialising the [B, C_out, 3, N, k] vector tensors.
 
@@ -271,23 +349,21 @@ def edge_lin_act_mean(feats: torch.Tensor, layer: "VecLinNormAct") -> torch.Tens
     channel is a quadratic form of the edge's C_in x C_in Gram matrix G = F Fᵀ:
     |k_c|² = V_cᵀ G V_c and <q_c, k_c> = W_cᵀ G V_c. The output q + coef·k, with the invariant
     scalar coef_c = (act(p_c) - p_c) / |k_c| and p_c = <q_c, k_c>/|k_c|, averaged over neighbours is
-    W mean(F) + Σ_a V_ca mean(coef_c F_a): scalar work on [B, N, k, C_out] plus small matrix products.
-    It equals the generic composition exactly (a test checks it in float64); it is only faster.
+    W mean(F) + mean_j(coef_j ⊙ V F_j). The work runs in chunks of ``chunk_rows`` points that stay
+    in cache, and the backward recomputes each chunk from ``feats`` (see :class:`_EdgeLinActMean`),
+    so memory grows with the point features, not with the edges times the channels. It equals the
+    generic composition exactly (a test checks it and its gradients in float64); it is only faster.
     """
     if layer.lin.s_in or layer.lin.s_out:
         raise ValueError("edge_lin_act_mean supports pure vector layers only")
     w = layer.lin.weight  # [Co, Ci]
     v = layer.act.lin_dir.weight @ w  # [Co, Ci]
     b, n, k, ci, _ = feats.shape
-    gram = (feats @ feats.transpose(-1, -2)).reshape(b, n, k, ci * ci)  # [B, N, k, Ci*Ci]
-    vv = (v[:, :, None] * v[:, None, :]).reshape(-1, ci * ci)  # [Co, Ci*Ci]
-    wv = (w[:, :, None] * v[:, None, :]).reshape(-1, ci * ci)
-    coef = _EdgeCoefficient.apply(gram @ wv.T, gram @ vv.T, layer.act_fn)  # [B, N, k, Co]
-    coef_t = coef.transpose(-1, -2) / k  # [B, N, Co, k]
-    out = w @ feats.mean(dim=2)  # [B, N, Co, 3]
-    for a in range(ci):  # + Σ_a V_ca Σ_j coef_c F_a / k
-        out = out + v[:, a, None] * (coef_t @ feats[..., a, :])
-    return out
+    wv = (w[:, :, None] * v[:, None, :]).reshape(-1, ci * ci)  # [Co, Ci*Ci]
+    vv = (v[:, :, None] * v[:, None, :]).reshape(-1, ci * ci)
+    flat = feats.reshape(b * n, k, ci, 3).contiguous()
+    out = _EdgeLinActMean.apply(flat, w, v, wv, vv, layer.act_fn, chunk_rows)  # [B*N, 3, Co]
+    return out.view(b, n, 3, -1).transpose(-1, -2)
 
 
 # --------------------------------------------------------------------------------------------
