@@ -36,9 +36,10 @@ def _channel_matmul(weight: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
         # weight gradient costs a [B, O, I] buffer, small next to the [B, I, M] input.
         out = torch.bmm(weight.expand(b, -1, -1), x)
     else:
-        # Few columns (U-Net conditioning, short sequences): fold the batch into the rows of one
-        # product; the [B*M, I] transposed copy is small and the weight gradient is a single GEMM.
-        out = (x.transpose(1, 2).reshape(b * m, c) @ weight.T).reshape(b, m, o).transpose(1, 2)
+        # Few columns (U-Net conditioning, short sequences): fold the batch into the columns of
+        # one product W [O, I] x [I, B*M]; the [I, B*M] copy is small, the weight gradient is a
+        # single GEMM, and the untransposed weight on the left streams fastest at batch 1.
+        out = (weight @ x.transpose(0, 1).reshape(c, b * m)).view(o, b, m).transpose(0, 1)
     return out.reshape(b, o, *v.shape[2:])
 
 
@@ -405,9 +406,12 @@ class VecDownsample1d(nn.Module):
         pad = self.conv.padding[0]
         windows = F.pad(x, (pad, pad)).unfold(-1, k, self.conv.stride[0])  # [B, C, 3, L', k]
         length = windows.shape[3]
-        cols = windows.permute(0, 2, 3, 1, 4).reshape(b * 3 * length, in_ch * k)
-        out = cols @ weight.reshape(out_ch, in_ch * k).T  # [B*3*L', O]
-        return out.reshape(b, 3, length, out_ch).permute(0, 3, 1, 2)
+        # The weight is the left operand, untransposed: at batch 1 (inference) these products
+        # stream the weights, and MKL reads a row-major left operand faster than a transposed
+        # right one (about 13 % of a DDIM-8 chunk; training is unaffected).
+        cols = windows.permute(1, 4, 0, 2, 3).reshape(in_ch * k, b * 3 * length)
+        out = weight.reshape(out_ch, in_ch * k) @ cols  # [O, B*3*L']
+        return out.view(out_ch, b, 3, length).transpose(0, 1)
 
 
 class VecUpsample1d(nn.Module):
