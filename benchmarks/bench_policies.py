@@ -5,12 +5,14 @@ Measures, per policy x configuration x dtype:
 * training step (forward, backward, AdamW, EMA) at batch 32 and 8 on random inputs,
 * single-observation chunk latency (batch 1) with DDIM-8 and DDPM-100 (the encoder runs once),
 * peak resident memory of a process doing one of those jobs (each job runs in its own process),
+  over the whole process and over the timed runs only (after the warm-up; with ``+compile`` the
+  warm-up includes the compiler's own memory),
 * counted FLOPs (matrix products and convolutions) of a training step and of one denoising step.
 
 Times are medians over ``--repeats`` runs after ``--warmup`` untimed runs. Example (what produced
 benchmarks/README.md)::
 
-    python benchmarks/bench_policies.py --threads 1 --repeats 3 --out benchmarks/results-cpu.md
+    python benchmarks/bench_policies.py --threads 1 --repeats 3 --warmup 2 --out benchmarks/results-cpu-1thread.md
 """
 
 from __future__ import annotations
@@ -53,8 +55,28 @@ def _inputs(policy, batch: int):
 def _autocast(dtype: str):
     import torch
 
-    # "bf16": autocast (weights stay fp32); "bf16-weights": the whole policy cast to bfloat16
-    return torch.autocast("cpu", dtype=torch.bfloat16) if dtype == "bf16" else contextlib.nullcontext()
+    # "bf16": autocast (weights stay fp32); "bf16-weights": the whole policy cast to bfloat16;
+    # a "+compile" suffix: the same with the networks compiled (policy.compile_networks()).
+    return torch.autocast("cpu", dtype=torch.bfloat16) if dtype.split("+")[0] == "bf16" else contextlib.nullcontext()
+
+
+def _reset_peak_rss() -> bool:
+    """Reset this process's peak-RSS counter (Linux: VmHWM), so that the timed runs' own peak can be
+    read after the warm-up (which, with torch.compile, includes the compiler's memory)."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def _peak_rss_gib() -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 2**20
+    raise RuntimeError("no VmHWM in /proc/self/status")
 
 
 def run_job(job: dict) -> dict:
@@ -74,6 +96,8 @@ def run_job(job: dict) -> dict:
         if job["kind"] == "train":
             raise ValueError("bf16-weights is an inference-only setting")
         policy = policy.to(torch.bfloat16)
+    if job["dtype"].endswith("+compile"):
+        policy.compile_networks()  # compiles during the warm-up runs
     out: dict = {"params": sum(p.numel() for p in policy.parameters())}
     times = []
     if job["kind"] == "train":
@@ -99,6 +123,8 @@ def run_job(job: dict) -> dict:
             out["gflop"] = fc.get_total_flops() / 1e9
             opt.zero_grad(set_to_none=True)
         for i in range(job["repeats"] + job["warmup"]):
+            if i == job["warmup"]:
+                steady = _reset_peak_rss()
             t0 = time.perf_counter()
             step()
             if i >= job["warmup"]:
@@ -120,6 +146,8 @@ def run_job(job: dict) -> dict:
                     policy._encode(obs["pc"], obs["state"])
                 out["gflop_encoder"] = fc.get_total_flops() / 1e9
         for i in range(job["repeats"] + job["warmup"]):
+            if i == job["warmup"]:
+                steady = _reset_peak_rss()
             t0 = time.perf_counter()
             with torch.no_grad(), _autocast(job["dtype"]):
                 policy.predict_action_chunk(obs, generator=torch.Generator().manual_seed(i))
@@ -127,7 +155,8 @@ def run_job(job: dict) -> dict:
                 times.append(time.perf_counter() - t0)
     out["median_s"] = statistics.median(times)
     out["times_s"] = times
-    out["peak_rss_gib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    out["peak_rss_gib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # the whole process
+    out["steady_peak_rss_gib"] = _peak_rss_gib() if steady else None  # the timed runs only
     return out
 
 
@@ -151,8 +180,10 @@ def main() -> None:
                     help="untimed runs first (default 2: the first steps of a process pay for fresh memory pages)")
     ap.add_argument("--policies", nargs="+", default=["equibot", "dp"], choices=["equibot", "dp"])
     ap.add_argument("--configs", nargs="+", default=["reference", "cpu"], choices=list(CONFIGS))
-    ap.add_argument("--dtypes", nargs="+", default=["fp32", "bf16"], choices=["fp32", "bf16", "bf16-weights"],
-                    help="bf16 = autocast; bf16-weights = policy cast to bfloat16 (inference kinds only)")
+    ap.add_argument("--dtypes", nargs="+", default=["fp32", "bf16"],
+                    choices=["fp32", "bf16", "bf16-weights", "fp32+compile", "bf16+compile"],
+                    help="bf16 = autocast; bf16-weights = policy cast to bfloat16 (inference kinds only); "
+                         "+compile = the networks compiled with torch.compile (compilation happens in the warm-up runs)")
     ap.add_argument("--kinds", nargs="+", default=["train32", "train8", "ddim8", "ddpm100"],
                     choices=["train32", "train8", "ddim8", "ddpm100"])
     ap.add_argument("--out", help="also write the markdown table to this file")
@@ -186,7 +217,7 @@ def main() -> None:
         f"Conditions: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
         f"{args.threads} thread(s), random inputs, medians of {args.repeats} runs after {args.warmup} warm-up runs, {date.today()}.",
         "",
-        "| config | policy | dtype | params | train step B=32 | train step B=8 | peak RSS (train B=32) | chunk DDIM-8 (B=1) | chunk DDPM-100 (B=1) | peak RSS (DDIM-8) | GFLOP train B=32 / denoise step / encoder |",
+        "| config | policy | dtype | params | train step B=32 | train step B=8 | peak RSS, process / timed steps (train B=32) | chunk DDIM-8 (B=1) | chunk DDPM-100 (B=1) | peak RSS, process / timed runs (DDIM-8) | GFLOP train B=32 / denoise step / encoder |",
         "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---|",
     ]
     for config, policy, dtype, c in rows:
@@ -194,7 +225,10 @@ def main() -> None:
             return _fmt_time(c[kind]["median_s"]) if kind in c else "–"
 
         def mem(kind):
-            return f"{c[kind]['peak_rss_gib']:.2f} GiB" if kind in c else "–"
+            if kind not in c:
+                return "–"
+            steady = c[kind].get("steady_peak_rss_gib")
+            return f"{c[kind]['peak_rss_gib']:.2f} / {steady:.2f} GiB" if steady else f"{c[kind]['peak_rss_gib']:.2f} GiB"
 
         fl = "–"
         if "train32" in c and "gflop" in c["train32"] and "ddim8" in c and "gflop_denoise_step" in c["ddim8"]:
@@ -205,8 +239,9 @@ def main() -> None:
     table = "\n".join(lines)
     print(table)
     if args.out:
-        with open(args.out, "w") as f:
-            f.write(f"Command: `python benchmarks/bench_policies.py {' '.join(sys.argv[1:])}`\n\n{table}\n")
+        from equibot.io import atomic_write_text
+
+        atomic_write_text(args.out, f"Command: `python benchmarks/bench_policies.py {' '.join(sys.argv[1:])}`\n\n{table}\n")
 
 
 if __name__ == "__main__":

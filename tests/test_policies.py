@@ -1,6 +1,8 @@
 """Policy unit: parameter counts, learning, checkpoints, and clear errors on bad input."""
 
 import json
+import os
+import shutil
 
 import numpy as np
 import pytest
@@ -193,3 +195,55 @@ def test_precomputed_film_gives_the_same_chunk(monkeypatch):
     monkeypatch.setattr(EquiBotPolicy, "MAX_PRECOMPUTED_FILM_ROWS", 0)
     slow = policy.predict_action_chunk(obs, initial_noise=noise, generator=torch.Generator().manual_seed(0))
     assert torch.allclose(fast, slow, rtol=1e-10, atol=1e-12)
+
+
+def _loss_and_grads(policy, batch, noise, timesteps):
+    loss = policy.compute_loss(batch, noise=noise, timesteps=timesteps)
+    params = [p for p in policy.parameters() if p.requires_grad]
+    return loss, torch.autograd.grad(loss, params, allow_unused=True)
+
+
+def _assert_same_loss_and_grads(a, b, rtol, atol):
+    assert torch.allclose(a[0], b[0], rtol=rtol, atol=atol)
+    for ga, gb in zip(a[1], b[1]):
+        if ga is None or gb is None:
+            assert ga is None and gb is None  # the reference's unused parameters
+            continue
+        assert torch.allclose(ga, gb, rtol=rtol, atol=atol)
+
+
+def test_compile_path_formula_matches_the_hand_written_backward(monkeypatch):
+    # Under torch.compile the VN layers trace a plain formula instead of their hand-written
+    # backward; run that branch eagerly (float64) and compare loss and every gradient.
+    torch.manual_seed(0)
+    policy = EquiBotPolicy(EquiBotConfig.preset("tiny")).double()
+    batch = {k: v.double() for k, v in _batch(policy.config, b=3).items()}
+    noise = torch.randn(3, policy.config.pred_horizon, policy.config.action_layout.size, dtype=torch.float64)
+    timesteps = torch.tensor([0, 4, 9])
+    reference = _loss_and_grads(policy, batch, noise, timesteps)
+    monkeypatch.setattr(torch.compiler, "is_compiling", lambda: True)
+    _assert_same_loss_and_grads(_loss_and_grads(policy, batch, noise, timesteps), reference, 1e-10, 1e-12)
+
+
+def test_compile_networks_keeps_checkpoint_names():
+    policy = EquiBotPolicy(EquiBotConfig.preset("tiny"))
+    names = list(policy.state_dict())
+    assert policy.compile_networks() is policy  # compiles lazily, at the first call
+    assert list(policy.state_dict()) == names
+
+
+@pytest.mark.skipif(os.environ.get("EQUIBOT_COMPILE_TESTS") != "1",
+                    reason="compiles for minutes on CPU; set EQUIBOT_COMPILE_TESTS=1 to run")
+@pytest.mark.skipif(shutil.which("g++") is None and shutil.which("clang++") is None,
+                    reason="torch.compile on CPU needs a C++ compiler")
+def test_compiled_networks_compute_the_same_loss_and_gradients():
+    torch.manual_seed(0)
+    eager = EquiBotPolicy(EquiBotConfig.preset("tiny"))
+    compiled = EquiBotPolicy(EquiBotConfig.preset("tiny"))
+    compiled.load_state_dict(eager.state_dict())
+    compiled.compile_networks()
+    batch = _batch(eager.config, b=3)
+    noise = torch.randn(3, eager.config.pred_horizon, eager.config.action_layout.size)
+    timesteps = torch.tensor([0, 4, 9])
+    _assert_same_loss_and_grads(_loss_and_grads(compiled, batch, noise, timesteps),
+                                _loss_and_grads(eager, batch, noise, timesteps), 1e-4, 1e-6)

@@ -105,7 +105,8 @@ def cmd_demos(a: argparse.Namespace) -> None:
 # ------------------------------------------------------------------------------------- train
 def train_run(task_name: str, method_name: str, data: Path, run_dir: Path, seed: int = 0, steps: int | None = None,
               num_demos: int | None = None, batch_size: int | None = None, resume: bool = False, lr: float | None = None,
-              policy_overrides: dict | None = None, progress: bool = True, stop_after: int | None = None) -> dict:
+              policy_overrides: dict | None = None, progress: bool = True, stop_after: int | None = None,
+              compile: bool = False) -> dict:
     """Train one task x method run into ``run_dir`` (see :mod:`equibot.training` for its layout)."""
     from .data.augment import AugmentationConfig, AugmentedWindows
     from .data.windows import WindowDataset
@@ -127,6 +128,7 @@ def train_run(task_name: str, method_name: str, data: Path, run_dir: Path, seed:
     train_kw = dict(task.train_overrides)
     train_kw.update({k: v for k, v in dict(steps=steps, batch_size=batch_size, lr=lr).items() if v is not None})
     train_kw["seed"] = seed
+    train_kw["compile"] = compile
     train_kw["save_every"] = max(1, train_kw.get("steps", 1000) // 5)
     tc = TrainConfig(**train_kw)
     run_dir = Path(run_dir)
@@ -142,7 +144,8 @@ def train_run(task_name: str, method_name: str, data: Path, run_dir: Path, seed:
 
 
 def cmd_train(a: argparse.Namespace) -> None:
-    out = train_run(a.task, a.method, Path(a.data), Path(a.run), a.seed, a.steps, a.num_demos, a.batch_size, a.resume, a.lr)
+    out = train_run(a.task, a.method, Path(a.data), Path(a.run), a.seed, a.steps, a.num_demos, a.batch_size, a.resume, a.lr,
+                    compile=a.compile)
     print(f"{a.run}: trained to step {out['step']} (last loss {out['last'].get('loss', float('nan')):.4f}, {out['seconds']:.0f} s)")
 
 
@@ -260,6 +263,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--lr", type=float, default=None, help="peak learning rate (default: the task preset's)")
     t.add_argument("--num-demos", type=int, default=None, help="train on the first K demonstrations only")
     t.add_argument("--resume", action="store_true", help="continue from the run directory's latest training state")
+    t.add_argument("--compile", action="store_true",
+                   help="torch.compile the networks: faster steps and less memory on long runs, after minutes of "
+                        "compilation (needs a C++ compiler on CPU)")
     t.set_defaults(func=cmd_train)
 
     e = sub.add_parser("eval", help="evaluate runs on OOD setups (fixed seeds, parallel episodes)")

@@ -61,6 +61,9 @@ class TrainConfig:
         log_every / save_every: steps between metric lines / checkpoints (the last step always saves).
         keep_checkpoints: how many EMA checkpoints to keep (the evaluation protocol uses the last 5).
         mixed_precision: "no" or "bf16" (autocast).
+        compile: compile the policy's networks with torch.compile before training (see
+            ``DiffusionPolicyBase.compile_networks``: faster steps and less memory for long runs,
+            minutes of compilation first; needs a C++ compiler on CPU).
         wandb_project: log to this wandb project as well (None: off).
     """
 
@@ -77,6 +80,7 @@ class TrainConfig:
     save_every: int = 500
     keep_checkpoints: int = 5
     mixed_precision: str = "no"
+    compile: bool = False
     wandb_project: str | None = None
 
     def __post_init__(self) -> None:
@@ -206,6 +210,8 @@ class Trainer:
         self.lr_scheduler = get_scheduler("cosine", self.optimizer, num_warmup_steps=config.warmup_steps,
                                           num_training_steps=config.steps)
         self.ema = EMA(self.policy, config.ema_power, config.ema_max_decay)
+        if config.compile:
+            self.policy.compile_networks()
         self.noise_generator = torch.Generator().manual_seed(config.seed)
         self.step = 0
         if resume:

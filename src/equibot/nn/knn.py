@@ -18,18 +18,18 @@ def knn(points: torch.Tensor, k: int, max_chunk_bytes: int = 64 * 2**20) -> torc
     if n < k:
         raise ValueError(f"point cloud has {n} points, but the kNN graph needs at least k={k}")
     with torch.no_grad():
-        sq = (points * points).sum(-1)  # [B, N]
+        # Per query q the ranking of ||q - p||² equals that of ||p||² - 2 q·p (||q||² is the same for
+        # every p): one product of [q, 1] with [-2p, ||p||²] gives it, with no extra pass.
+        ones = torch.ones_like(points[..., :1])
+        queries = torch.cat([points, ones], dim=-1)  # [B, N, 4]
+        keys = torch.cat([-2.0 * points, (points * points).sum(-1, keepdim=True)], dim=-1).transpose(1, 2)  # [B, 4, N]
         per_row = max(1, b * n * points.element_size())
         chunk = max(1, min(n, max_chunk_bytes // per_row))
         out = []
         for start in range(0, n, chunk):
-            q = points[:, start : start + chunk]
-            # squared distances ||q||^2 + ||p||^2 - 2 q.p, shape [B, chunk, N]
-            d = torch.baddbmm(sq[:, None, :], q, points.transpose(1, 2), alpha=-2.0)
-            d += sq[:, start : start + chunk, None]
-            # make the query itself come first even when rounding gives it a tiny non-zero distance
-            rows = torch.arange(q.shape[1], device=points.device)
-            d[:, rows, start + rows] = -1.0
+            d = torch.bmm(queries[:, start : start + chunk], keys)  # [B, chunk, N]
+            # the query itself first, whatever the rounding (and ahead of exact duplicates)
+            d.diagonal(offset=start, dim1=1, dim2=2).fill_(float("-inf"))
             out.append(d.topk(k, dim=-1, largest=False, sorted=True).indices)
         return torch.cat(out, dim=1)
 

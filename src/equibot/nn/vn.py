@@ -172,7 +172,18 @@ def vn_activation(q: torch.Tensor, k: torch.Tensor, act: Callable[[torch.Tensor]
     ``q``, ``k``: [B, C, 3, *rest]. With ReLU this keeps q where p >= 0 and otherwise removes the
     component of q along k_hat (the VN-ReLU). Where k ~ 0, k_hat = 0 and the layer is the identity.
     """
+    if torch.compiler.is_compiling():
+        # Under torch.compile the plain formula lets the compiler fuse it and derive its backward
+        # (the hand-written backward below exists to save memory and passes in eager mode).
+        return _vn_activation_formula(q, k, act)
     return _VNActivation.apply(q, k, act)
+
+
+def _vn_activation_formula(q: torch.Tensor, k: torch.Tensor, act: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:
+    """:func:`vn_activation` as plain tensor operations (what torch.compile traces)."""
+    norm = _xyz_dot(k, k).sqrt().clamp_min(NORM_EPS)
+    p = _xyz_dot(q, k) / norm
+    return torch.addcmul(q, (act(p) - p) / norm, k)
 
 
 def _normalize_xyz(x: torch.Tensor) -> torch.Tensor:
@@ -340,6 +351,9 @@ class _EdgeLinActMean(torch.autograd.Function):
         return d_feats, d_w, d_v, d_wv, d_vv, None, None
 
 
+# Left to eager mode under torch.compile: it is already a fused, chunked kernel, and tracing its
+# chunk loop would unroll it.
+@torch.compiler.disable
 def edge_lin_act_mean(feats: torch.Tensor, layer: "VecLinNormAct", chunk_rows: int = EDGE_CHUNK_ROWS) -> torch.Tensor:
     """``layer`` applied to every edge, then the mean over the neighbours, computed without
     materialising the [B, C_out, 3, N, k] vector tensors.

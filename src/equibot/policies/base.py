@@ -207,6 +207,23 @@ class DiffusionPolicyBase(nn.Module):
             self._action_queue.extend(chunk[:, : self.config.action_horizon].unbind(1))
         return self._action_queue.popleft()
 
+    # ------------------------------------------------------------------ speed
+    def compile_networks(self, **compile_kwargs: Any) -> "DiffusionPolicyBase":
+        """Compile the encoder and the noise-prediction network with ``torch.compile``, in place.
+
+        Parameter names, checkpoints and results are unchanged (up to floating-point rounding);
+        what changes is speed and memory: the compiler fuses the elementwise work between matrix
+        products (in the VN layers, most of the time on CPU) and chooses what to keep for backward.
+        The first calls compile (minutes on CPU for the reference configuration, cached on disk
+        afterwards) and each new input shape compiles again, so it pays off for training runs and
+        long-lived inference servers, not for one-off predictions. It needs a C++ compiler on CPU.
+        ``compile_kwargs`` go to ``torch.compile`` (e.g. ``mode``, ``dynamic``). A deep copy (the
+        trainer's EMA policy) is not compiled. Returns ``self``.
+        """
+        for net in (self.encoder, self.noise_pred_net):
+            net.compile(**compile_kwargs)
+        return self
+
     # ------------------------------------------------------------------ checkpoints
     def save_pretrained(self, directory: str | os.PathLike) -> Path:
         """Write ``config.json`` and ``model.safetensors`` into ``directory`` (each atomically)."""
