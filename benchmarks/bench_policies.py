@@ -187,11 +187,22 @@ def main() -> None:
     ap.add_argument("--kinds", nargs="+", default=["train32", "train8", "ddim8", "ddpm100"],
                     choices=["train32", "train8", "ddim8", "ddpm100"])
     ap.add_argument("--out", help="also write the markdown table to this file")
+    ap.add_argument("--resume", action="store_true",
+                    help="reuse the finished jobs of an interrupted run with the same --out (kept in OUT.jobs.json)")
     ap.add_argument("--job", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.job:
         print(json.dumps(run_job(json.loads(args.job))))
         return
+
+    from equibot.io import atomic_write_text
+
+    # Each finished job is recorded at once, so an interrupted run can continue (--resume).
+    jobs_file = f"{args.out}.jobs.json" if args.out else None
+    done: dict = {}
+    if args.resume and jobs_file and os.path.exists(jobs_file):
+        with open(jobs_file) as f:
+            done = json.load(f)
 
     rows = []
     for config in args.configs:
@@ -207,8 +218,15 @@ def main() -> None:
                         job.update(kind="train", batch=int(kind[5:]))
                     else:
                         job.update(kind=kind)
-                    print(f"[bench] {config} {policy} {dtype} {kind} ...", file=sys.stderr, flush=True)
-                    cells[kind] = _spawn(job)
+                    key = json.dumps(job, sort_keys=True)
+                    if key in done:
+                        print(f"[bench] {config} {policy} {dtype} {kind}: reused (--resume)", file=sys.stderr, flush=True)
+                    else:
+                        print(f"[bench] {config} {policy} {dtype} {kind} ...", file=sys.stderr, flush=True)
+                        done[key] = _spawn(job)
+                        if jobs_file:
+                            atomic_write_text(jobs_file, json.dumps(done, indent=1))
+                    cells[kind] = done[key]
                 rows.append((config, policy, dtype, cells))
 
     import torch
@@ -239,8 +257,6 @@ def main() -> None:
     table = "\n".join(lines)
     print(table)
     if args.out:
-        from equibot.io import atomic_write_text
-
         atomic_write_text(args.out, f"Command: `python benchmarks/bench_policies.py {' '.join(sys.argv[1:])}`\n\n{table}\n")
 
 

@@ -247,3 +247,16 @@ def test_compiled_networks_compute_the_same_loss_and_gradients():
     timesteps = torch.tensor([0, 4, 9])
     _assert_same_loss_and_grads(_loss_and_grads(compiled, batch, noise, timesteps),
                                 _loss_and_grads(eager, batch, noise, timesteps), 1e-4, 1e-6)
+
+
+@pytest.mark.parametrize("config_cls, policy_cls", POLICIES)
+def test_bf16_autocast_training_step(config_cls, policy_cls):
+    # TrainConfig(mixed_precision="bf16") runs the loss under autocast; every layer must accept it.
+    torch.manual_seed(0)
+    policy = policy_cls(config_cls.preset("tiny"))
+    batch = _batch(policy.config, b=2)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        loss = policy.compute_loss(batch)
+    loss.backward()
+    grads = [p.grad for p in policy.parameters() if p.grad is not None]
+    assert torch.isfinite(loss) and grads and all(torch.isfinite(g).all() for g in grads)

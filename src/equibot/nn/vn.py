@@ -292,8 +292,15 @@ class _EdgeLinActMean(torch.autograd.Function):
     three paths (mean, direction vectors, Gram matrix).
     """
 
+    # Autocast is off inside, forward and backward (any device): the layer is elementwise-bound,
+    # so bfloat16 would save no time, and its products must not mix dtypes with its accumulators.
     @staticmethod
     def forward(ctx, feats, w, v, wv, vv, act, chunk_rows):
+        with torch.autocast(feats.device.type, enabled=False):
+            return _EdgeLinActMean._forward(ctx, feats, w, v, wv, vv, act, chunk_rows)
+
+    @staticmethod
+    def _forward(ctx, feats, w, v, wv, vv, act, chunk_rows):
         rows, k, ci, _ = feats.shape
         co = w.shape[0]
         out = feats.new_empty(rows, 3, co)
@@ -313,6 +320,11 @@ class _EdgeLinActMean(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad):
+        with torch.autocast(grad.device.type, enabled=False):
+            return _EdgeLinActMean._backward(ctx, grad)
+
+    @staticmethod
+    def _backward(ctx, grad):
         feats, w, v, wv, vv = ctx.saved_tensors
         act, chunk_rows = ctx.act, ctx.chunk_rows
         rows, k, ci, _ = feats.shape
@@ -376,8 +388,9 @@ def edge_lin_act_mean(feats: torch.Tensor, layer: "VecLinNormAct", chunk_rows: i
     b, n, k, ci, _ = feats.shape
     wv = (w[:, :, None] * v[:, None, :]).reshape(-1, ci * ci)  # [Co, Ci*Ci]
     vv = (v[:, :, None] * v[:, None, :]).reshape(-1, ci * ci)
-    flat = feats.reshape(b * n, k, ci, 3).contiguous()
-    out = _EdgeLinActMean.apply(flat, w, v, wv, vv, layer.act_fn, chunk_rows)  # [B*N, 3, Co]
+    dtype = torch.promote_types(feats.dtype, w.dtype)  # one dtype inside (see _EdgeLinActMean)
+    flat = feats.reshape(b * n, k, ci, 3).to(dtype).contiguous()
+    out = _EdgeLinActMean.apply(flat, w.to(dtype), v.to(dtype), wv.to(dtype), vv.to(dtype), layer.act_fn, chunk_rows)  # [B*N, 3, Co]
     return out.view(b, n, 3, -1).transpose(-1, -2)
 
 
