@@ -108,10 +108,10 @@ def run_job(job: dict) -> dict:
         def step():
             with _autocast(job["dtype"]):
                 loss = policy.compute_loss(batch)
-            opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
             ema.update(policy)
+            opt.zero_grad(set_to_none=True)  # as the trainer: gradients freed before the next forward
 
         if job.get("flops"):
             from torch.utils.flop_counter import FlopCounterMode

@@ -383,14 +383,16 @@ def edge_lin_act_mean(feats: torch.Tensor, layer: "VecLinNormAct", chunk_rows: i
     """
     if layer.lin.s_in or layer.lin.s_out:
         raise ValueError("edge_lin_act_mean supports pure vector layers only")
-    w = layer.lin.weight  # [Co, Ci]
-    v = layer.act.lin_dir.weight @ w  # [Co, Ci]
     b, n, k, ci, _ = feats.shape
-    wv = (w[:, :, None] * v[:, None, :]).reshape(-1, ci * ci)  # [Co, Ci*Ci]
-    vv = (v[:, :, None] * v[:, None, :]).reshape(-1, ci * ci)
-    dtype = torch.promote_types(feats.dtype, w.dtype)  # one dtype inside (see _EdgeLinActMean)
-    flat = feats.reshape(b * n, k, ci, 3).to(dtype).contiguous()
-    out = _EdgeLinActMean.apply(flat, w.to(dtype), v.to(dtype), wv.to(dtype), vv.to(dtype), layer.act_fn, chunk_rows)  # [B*N, 3, Co]
+    # One dtype throughout and no autocast (see _EdgeLinActMean), V = W_dir W included.
+    dtype = torch.promote_types(feats.dtype, layer.lin.weight.dtype)
+    with torch.autocast(feats.device.type, enabled=False):
+        w = layer.lin.weight.to(dtype)  # [Co, Ci]
+        v = layer.act.lin_dir.weight.to(dtype) @ w  # [Co, Ci]
+        wv = (w[:, :, None] * v[:, None, :]).reshape(-1, ci * ci)  # [Co, Ci*Ci]
+        vv = (v[:, :, None] * v[:, None, :]).reshape(-1, ci * ci)
+        flat = feats.reshape(b * n, k, ci, 3).to(dtype).contiguous()
+        out = _EdgeLinActMean.apply(flat, w, v, wv, vv, layer.act_fn, chunk_rows)  # [B*N, 3, Co]
     return out.view(b, n, 3, -1).transpose(-1, -2)
 
 
