@@ -233,14 +233,18 @@ def main() -> None:
 
     lines = [
         f"Conditions: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
-        f"{args.threads} thread(s), random inputs, medians of {args.repeats} runs after {args.warmup} warm-up runs, {date.today()}.",
+        f"{args.threads} thread(s), random inputs, medians (min–max) of {args.repeats} runs after {args.warmup} warm-up runs, "
+        f"{date.today()}.",
         "",
         "| config | policy | dtype | params | train step B=32 | train step B=8 | peak RSS, process / timed steps (train B=32) | chunk DDIM-8 (B=1) | chunk DDPM-100 (B=1) | peak RSS, process / timed runs (DDIM-8) | GFLOP train B=32 / denoise step / encoder |",
         "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---|",
     ]
     for config, policy, dtype, c in rows:
         def t(kind):
-            return _fmt_time(c[kind]["median_s"]) if kind in c else "–"
+            if kind not in c:
+                return "–"
+            times = c[kind]["times_s"]
+            return f"{_fmt_time(c[kind]['median_s'])} ({_fmt_time(min(times))}–{_fmt_time(max(times))})"
 
         def mem(kind):
             if kind not in c:
