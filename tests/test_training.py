@@ -32,10 +32,10 @@ def store(tmp_path_factory) -> str:
     return str(path)
 
 
-def _trainer(store, run_dir, resume=False, steps=6):
+def _trainer(store, run_dir, resume=False, steps=6, compile=False):
     torch.manual_seed(123)
     ds = WindowDataset(store, CFG.obs_horizon, CFG.pred_horizon, num_points=32)
-    tc = TrainConfig(steps=steps, batch_size=8, warmup_steps=2, log_every=1, save_every=100)
+    tc = TrainConfig(steps=steps, batch_size=8, warmup_steps=2, log_every=1, save_every=100, compile=compile)
     return Trainer(EquiBotPolicy(CFG), ds, tc, run_dir, resume=resume, progress=False)
 
 
@@ -107,3 +107,17 @@ def test_two_processes_equal_one_process_on_the_combined_batch(store, tmp_path):
     torch.manual_seed(0)
     init = EquiBotPolicy(CFG).double().state_dict()
     assert any(not torch.allclose(init[k], a[k]) for k in a)
+
+
+@pytest.mark.skipif(os.environ.get("EQUIBOT_COMPILE_TESTS") != "1",
+                    reason="compiles for minutes on CPU; set EQUIBOT_COMPILE_TESTS=1 to run")
+def test_compiled_training_matches_eager_and_saves_loadable_checkpoints(store, tmp_path):
+    def losses(run_dir):
+        return [json.loads(line)["loss"] for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+
+    _trainer(store, tmp_path / "eager", steps=4).train()
+    _trainer(store, tmp_path / "compiled", steps=4, compile=True).train()
+    assert np.allclose(losses(tmp_path / "compiled"), losses(tmp_path / "eager"), rtol=1e-3)
+    run = tmp_path / "compiled"
+    policy = load_policy(run / "checkpoints" / (run / "checkpoints" / "latest").read_text())
+    assert isinstance(policy, EquiBotPolicy)
