@@ -21,6 +21,8 @@ import sys
 import time
 from datetime import date
 
+from _common import publish_table
+
 
 def _fmt(times: list[float]) -> str:
     def one(s: float) -> str:
@@ -43,7 +45,6 @@ def main() -> None:
     import torch
 
     from equibot import DiffusionPolicy, DiffusionPolicyConfig, EquiBotConfig, EquiBotPolicy
-    from equibot.io import atomic_write_text
     from equibot.training import EMA, _adamw
 
     torch.set_num_threads(args.threads)
@@ -107,10 +108,7 @@ def main() -> None:
         "| measurement | eager: median (min–max) | compiled: median (min–max) | median of compiled / eager per pair |",
         "|---|---:|---:|---:|",
     ] + [f"| {a} | {b} | {c} | {d} |" for a, b, c, d in rows]
-    table = "\n".join(lines)
-    print(table)
-    if args.out:
-        atomic_write_text(args.out, f"Command: `python benchmarks/ab_compile.py {' '.join(sys.argv[1:])}`\n\n{table}\n")
+    publish_table("\n".join(lines), args.out, "ab_compile.py")
 
 
 if __name__ == "__main__":

@@ -12,7 +12,8 @@ Measures, per policy x configuration x dtype:
 Times are medians over ``--repeats`` runs after ``--warmup`` untimed runs. Example (what produced
 benchmarks/README.md)::
 
-    python benchmarks/bench_policies.py --threads 1 --repeats 3 --warmup 2 --out benchmarks/results-cpu-1thread.md
+    python benchmarks/bench_policies.py --threads 1 --repeats 5 --warmup 2 --dtypes fp32 bf16 fp32+compile \
+        --out benchmarks/results-cpu-1thread.md
 """
 
 from __future__ import annotations
@@ -28,6 +29,8 @@ import subprocess
 import sys
 import time
 from datetime import date
+
+from _common import publish_table
 
 CONFIGS = {"reference": "reference", "cpu": "cpu"}
 
@@ -258,10 +261,7 @@ def main() -> None:
         params = next(iter(c.values()))["params"]
         lines.append(f"| {config} | {policy} | {dtype} | {params:,} | {t('train32')} | {t('train8')} | {mem('train32')} | "
                      f"{t('ddim8')} | {t('ddpm100')} | {mem('ddim8')} | {fl} |")
-    table = "\n".join(lines)
-    print(table)
-    if args.out:
-        atomic_write_text(args.out, f"Command: `python benchmarks/bench_policies.py {' '.join(sys.argv[1:])}`\n\n{table}\n")
+    publish_table("\n".join(lines), args.out, "bench_policies.py")
 
 
 if __name__ == "__main__":

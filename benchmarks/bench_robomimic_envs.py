@@ -14,7 +14,6 @@ import argparse
 import datetime
 import os
 import platform
-import statistics
 import time
 from pathlib import Path
 
@@ -27,28 +26,21 @@ from equibot.envs.robomimic import TASKS, RobomimicEnv  # noqa: E402
 from equibot.experts.robomimic import generate_episode  # noqa: E402
 from equibot.io import atomic_write_text  # noqa: E402
 
-
-def _median_time(fn, n: int) -> float:
-    times = []
-    for _ in range(n):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
+from _common import median_time  # noqa: E402
 
 
 def bench(task: str, n_steps: int, n_demos: int) -> dict:
     points = int(TASKS[task]["paper_points"])
     env = RobomimicEnv(task, num_points=points)
     try:
-        reset = _median_time(lambda: env.reset(seed=0), 3)
+        reset = median_time(lambda: env.reset(seed=0), 3)
         env.reset(seed=0)
         zero = np.zeros(7, dtype=np.float32)
-        step = _median_time(lambda: env.step(zero), n_steps)
+        step = median_time(lambda: env.step(zero), n_steps)
         data = env.suite_env.sim.data._data
-        one = _median_time(lambda: render_depth_and_segmentation(env._renderer, data, env._cam_id), 20)
-        two = _median_time(lambda: render_depth_and_segmentation_two_pass(env._renderer, data, env._cam_id), 20)
-        cloud = _median_time(env._render_pc, 20)
+        one = median_time(lambda: render_depth_and_segmentation(env._renderer, data, env._cam_id), 20)
+        two = median_time(lambda: render_depth_and_segmentation_two_pass(env._renderer, data, env._cam_id), 20)
+        cloud = median_time(env._render_pc, 20)
     finally:
         env.close()
     demos = []

@@ -21,20 +21,9 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import statistics
-import sys
-import time
 from datetime import date
 
-
-def _median_time(fn, repeats: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+from _common import median_time, publish_table
 
 
 def main() -> None:
@@ -48,11 +37,9 @@ def main() -> None:
     import torch
 
     from equibot import DiffusionPolicy, DiffusionPolicyConfig, EquiBotConfig, EquiBotPolicy
-    from equibot.io import atomic_write_text
-
     torch.set_num_threads(args.threads)
     buf = torch.ones(int(args.buffer_gib * 2**30 / 4))
-    bandwidth = buf.numel() * 4 / _median_time(buf.sum, args.repeats)  # bytes / s
+    bandwidth = buf.numel() * 4 / median_time(buf.sum, args.repeats, warmup=1)  # bytes / s
     del buf
 
     rows = []
@@ -65,7 +52,7 @@ def main() -> None:
         pc = torch.randn(1, cfg.obs_horizon, cfg.num_points, 3)
         state = torch.randn(1, cfg.obs_horizon, cfg.state_layout.size)
         with torch.no_grad():
-            encoder_s = _median_time(lambda: policy._encode(pc, state), args.repeats)
+            encoder_s = median_time(lambda: policy._encode(pc, state), args.repeats, warmup=1)
         step_floor = step_bytes / bandwidth
         rows.append((name, step_bytes, encoder_s, step_floor))
 
@@ -81,10 +68,7 @@ def main() -> None:
     for name, step_bytes, encoder_s, step_floor in rows:
         lines.append(f"| {name} | {step_bytes / 1e6:.0f} MB | {encoder_s * 1e3:.0f} ms | {step_floor * 1e3:.1f} ms | "
                      f"{(encoder_s + 8 * step_floor) * 1e3:.0f} ms | {encoder_s + 100 * step_floor:.2f} s |")
-    table = "\n".join(lines)
-    print(table)
-    if args.out:
-        atomic_write_text(args.out, f"Command: `python benchmarks/latency_floor.py {' '.join(sys.argv[1:])}`\n\n{table}\n")
+    publish_table("\n".join(lines), args.out, "latency_floor.py")
 
 
 if __name__ == "__main__":
