@@ -161,3 +161,74 @@ def test_hand_written_vn_backward_matches_autograd():
         q = torch.randn(2, 3, 3, 5, dtype=torch.float64, requires_grad=True)
         k = torch.randn(2, 3, 3, 5, dtype=torch.float64, requires_grad=True)
         assert torch.autograd.gradcheck(lambda a, b: _VNActivation.apply(a, b, act), (q, k))
+
+
+def _point_layer_composition(y, w, w_dir, act, bias=None):
+    from equibot.nn.vn import _channel_matmul, vn_activation
+
+    q = _channel_matmul(w, y) + (0 if bias is None else bias[..., None])
+    return vn_activation(q, _channel_matmul(w_dir, q), act)
+
+
+def test_fused_point_layer_matches_composition_with_gradients():
+    from equibot.nn.vn import point_lin_act
+
+    for act in (F.relu, F.mish):
+        for with_bias in (False, True):
+            y = torch.randn(5, 6, 3, 7, dtype=torch.float64, requires_grad=True)
+            w = torch.randn(4, 6, dtype=torch.float64, requires_grad=True)
+            w_dir = torch.randn(4, 4, dtype=torch.float64, requires_grad=True)
+            bias = torch.randn(5, 4, 3, dtype=torch.float64, requires_grad=True) if with_bias else None
+            params = [y, w, w_dir] + ([bias] if with_bias else [])
+            slow = _point_layer_composition(y, w, w_dir, act, bias)
+            weight = torch.randn_like(slow)
+            slow_grads = torch.autograd.grad((slow * weight).sum(), params)
+            # one cloud per chunk, two per chunk (ragged last chunk), everything in one chunk
+            for chunk_elems in (1, 2 * 4 * 3 * 7, 10**9):
+                fast = point_lin_act(y, w, w_dir, act, bias=bias, chunk_elems=chunk_elems)
+                assert rel_err(fast, slow) < 1e-12
+                for a, b in zip(torch.autograd.grad((fast * weight).sum(), params), slow_grads):
+                    assert rel_err(a, b) < 1e-10
+            # no gradient for the input: the parameters' still match
+            fast = point_lin_act(y.detach(), w, w_dir, act, bias=bias, chunk_elems=1)
+            for a, b in zip(torch.autograd.grad((fast * weight).sum(), params[1:]), slow_grads[1:]):
+                assert rel_err(a, b) < 1e-10
+
+
+def test_fused_point_layer_check_has_teeth():
+    # Control: the same comparison against a composition with the direction vector dropped from
+    # the activation (k = q) fails by a wide margin.
+    from equibot.nn.vn import point_lin_act, vn_activation, _channel_matmul
+
+    y = torch.randn(3, 6, 3, 7, dtype=torch.float64)
+    w, w_dir = torch.randn(4, 6, dtype=torch.float64), torch.randn(4, 4, dtype=torch.float64)
+    q = _channel_matmul(w, y)
+    assert rel_err(point_lin_act(y, w, w_dir, F.relu), vn_activation(q, q, F.relu)) > 1e-2
+
+
+def test_fused_point_layer_is_equivariant():
+    from equibot.nn.vn import point_lin_act
+
+    y = torch.randn(2, 6, 3, 9, dtype=torch.float64)
+    w, w_dir = torch.randn(4, 6, dtype=torch.float64), torch.randn(4, 4, dtype=torch.float64)
+    bias = torch.randn(2, 4, 3, dtype=torch.float64)
+    out = point_lin_act(y, w, w_dir, F.relu, bias=bias)
+    out_r = point_lin_act(rotate_channels(y, R), w, w_dir, F.relu, bias=rotate_channels(bias, R))
+    assert rel_err(out_r, rotate_channels(out, R)) < TOL
+
+
+@pytest.mark.parametrize("length,k,stride,pad", [(16, 5, 1, 2), (16, 3, 2, 1), (5, 3, 2, 1), (4, 5, 1, 2), (1, 5, 1, 2), (8, 1, 1, 0)])
+def test_im2col_matches_unfold_with_gradients(length, k, stride, pad):
+    from equibot.nn.vn import im2col
+
+    x = torch.randn(2, 3, 3, length, dtype=torch.float64, requires_grad=True)
+    slow = F.pad(x, (pad, pad)).unfold(-1, k, stride).permute(1, 4, 0, 2, 3).reshape(3 * k, -1)
+    fast = im2col(x, k, stride, pad)
+    assert torch.equal(fast, slow)
+    weight = torch.randn_like(slow)
+    (g_slow,) = torch.autograd.grad((slow * weight).sum(), x)
+    (g_fast,) = torch.autograd.grad((fast * weight).sum(), x)
+    assert rel_err(g_fast, g_slow) < 1e-14
+    # control: the comparison notices a one-step shift in time
+    if length > 1:
+        assert not torch.equal(im2col(x.roll(1, -1), k, stride, pad), slow)

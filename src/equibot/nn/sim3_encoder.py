@@ -20,7 +20,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .knn import gather_neighbours, knn
-from .vn import NORM_EPS, VecLinear, VecLinNormAct, _channel_matmul, edge_lin_act_mean
+from .vn import NORM_EPS, VecLinear, VecLinNormAct, _channel_matmul, edge_lin_act_mean, point_lin_act
 
 
 def edge_features(x: torch.Tensor, k: int) -> torch.Tensor:
@@ -45,9 +45,8 @@ def lin_act_with_pooled(layer: VecLinNormAct, y: torch.Tensor) -> torch.Tensor:
     """
     h = y.shape[1]
     w = layer.lin.weight
-    pooled = y.mean(dim=-1)  # [B, h, 3]
-    q = _channel_matmul(w[:, :h], y) + _channel_matmul(w[:, h:], pooled)[..., None]
-    return layer.act(q)
+    pooled = _channel_matmul(w[:, h:], y.mean(dim=-1))  # [B, h_out, 3], one vector per cloud
+    return point_lin_act(y, w[:, :h], layer.act.lin_dir.weight, layer.act_fn, bias=pooled)
 
 
 class VecPointNet(nn.Module):

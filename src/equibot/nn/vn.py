@@ -138,32 +138,40 @@ class _VNActivation(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, q, k, act):
-        norm = _xyz_dot(k, k).sqrt_().clamp_min_(NORM_EPS)
-        p = _xyz_dot(q, k).div_(norm)
-        coef = (act(p) - p).div_(norm)
         ctx.save_for_backward(q, k)
         ctx.act = act
-        return torch.addcmul(q, coef, k)
+        return torch.addcmul(q, _vn_coefficient(q, k, act), k)
 
     @staticmethod
     def backward(ctx, grad):
         q, k = ctx.saved_tensors
-        grad = grad.contiguous()  # e.g. the broadcast gradient of a following mean
-        norm = _xyz_dot(k, k).sqrt_().clamp_min_(NORM_EPS)
-        inv = norm.reciprocal()
-        p = _xyz_dot(q, k).mul_(inv)
-        with torch.enable_grad():
-            p_ = p.detach().requires_grad_(True)
-            y = ctx.act(p_)
-            (dact,) = torch.autograd.grad(y, p_, torch.ones_like(y))
-        a = y.detach() - p
-        a_prime = dact - 1
-        gu = _xyz_dot(grad, k).mul_(inv)  # g·u
-        s = a_prime * gu  # a' (g·u)
-        grad_q = torch.addcmul(grad, s * inv, k)  # g + a'(g·u) u
-        big = torch.addcmul(a * grad, s, q)  # G
-        grad_k = torch.addcmul(big, _xyz_dot(big, k).mul_(-inv * inv), k).mul_(inv)
+        grad_q, grad_k = _vn_activation_grads(q, k, grad, ctx.act)
         return grad_q, grad_k, None
+
+
+def _vn_coefficient(q: torch.Tensor, k: torch.Tensor, act) -> torch.Tensor:
+    """The invariant scalar ``(act(p) - p) / |k|`` [B, C, 1, *rest] of :func:`vn_activation`."""
+    norm = _xyz_dot(k, k).sqrt_().clamp_min_(NORM_EPS)
+    p = _xyz_dot(q, k).div_(norm)
+    return (act(p) - p).div_(norm)
+
+
+def _vn_activation_grads(q: torch.Tensor, k: torch.Tensor, grad: torch.Tensor, act) -> tuple[torch.Tensor, torch.Tensor]:
+    """Gradients (dq, dk) of :func:`vn_activation` at (q, k) for the output gradient ``grad``
+    (formulas in :class:`_VNActivation`); all [B, C, 3, *rest]."""
+    grad = grad.contiguous()  # e.g. the broadcast gradient of a following mean
+    norm = _xyz_dot(k, k).sqrt_().clamp_min_(NORM_EPS)
+    inv = norm.reciprocal()
+    p = _xyz_dot(q, k).mul_(inv)
+    y, dact = _act_with_derivative(act, p)
+    a = y.sub_(p)
+    a_prime = dact.sub_(1)
+    gu = _xyz_dot(grad, k).mul_(inv)  # g·u
+    s = a_prime.mul_(gu)  # a' (g·u)
+    grad_q = torch.addcmul(grad, s * inv, k)  # g + a'(g·u) u
+    big = torch.addcmul(a * grad, s, q)  # G
+    grad_k = torch.addcmul(big, _xyz_dot(big, k).mul_(-inv * inv), k).mul_(inv)
+    return grad_q, grad_k
 
 
 def vn_activation(q: torch.Tensor, k: torch.Tensor, act: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:
@@ -223,6 +231,8 @@ class VecLinNormAct(nn.Module):
         self.act_fn = act
 
     def forward(self, v: torch.Tensor, s: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        if self.lin.s_in == 0 and self.lin.s_out == 0 and self.lin.v_in >= self.lin.v_out and v.dim() > 3:
+            return point_lin_act(v, self.lin.weight, self.act.lin_dir.weight, self.act_fn), None
         if self.lin.s_in == 0 and self.lin.v_in < self.lin.v_out:
             q = _channel_matmul(self.lin.weight, v)
             k = _channel_matmul(self.act.lin_dir.weight @ self.lin.weight, v)
@@ -396,6 +406,103 @@ def edge_lin_act_mean(feats: torch.Tensor, layer: "VecLinNormAct", chunk_rows: i
     return out.view(b, n, 3, -1).transpose(-1, -2)
 
 
+# Elements of one chunk's [clouds, C_out, 3, N] tensors in the fused point layer: whole clouds per
+# chunk, about 0.5 MB each in fp32, so that its half-dozen temporaries stay in the core's caches.
+POINT_CHUNK_ELEMS = 2**17
+
+
+class _PointLinAct(torch.autograd.Function):
+    """The fused point layer of :func:`point_lin_act`, processed in chunks of whole clouds.
+
+    Inputs: ``y`` [B, C, 3, M], ``w`` [O, C], ``w_dir`` [O, O], ``bias`` [B, O, 3] or None.
+    Per chunk: q = w y (+ bias), k = w_dir q, out = q + coef·k (the VN nonlinearity). Only ``y``
+    is saved (the caller's next layer keeps ``out``); the backward recomputes q and k per chunk,
+    takes (dq, dk) from :func:`_vn_activation_grads`, then dq += w_dirᵀ dk, d w_dir = Σ dk qᵀ,
+    d w = Σ dq yᵀ, d bias = Σ_M dq and dy = wᵀ dq.
+    """
+
+    # Autocast is off inside (as in _EdgeLinActMean): the layer is elementwise-bound, and its
+    # products must not mix dtypes with its accumulators.
+    @staticmethod
+    def forward(ctx, y, w, w_dir, bias, act, chunk):
+        with torch.autocast(y.device.type, enabled=False):
+            out = torch.empty(y.shape[0], w.shape[0], *y.shape[2:], dtype=y.dtype, device=y.device)
+            for s in range(0, y.shape[0], chunk):
+                q, k = _PointLinAct._qk(y[s : s + chunk], w, w_dir, None if bias is None else bias[s : s + chunk])
+                torch.addcmul(q, _vn_coefficient(q, k, act), k, out=out[s : s + chunk])
+        ctx.save_for_backward(y, w, w_dir, bias)
+        ctx.act, ctx.chunk = act, chunk
+        return out
+
+    @staticmethod
+    def _qk(y, w, w_dir, bias):
+        """q = w y (+ bias) and k = w_dir q for a chunk y [r, C, 3, M] -> two [r, O, 3, M]."""
+        r, c, _, m = y.shape
+        o = w.shape[0]
+        # bmm with an expanded weight, not matmul: matmul would fold the batch through a transposed copy.
+        q = torch.bmm(w.expand(r, -1, -1), y.view(r, c, 3 * m)).view(r, o, 3, m)
+        if bias is not None:
+            q += bias[..., None]
+        k = torch.bmm(w_dir.expand(r, -1, -1), q.view(r, o, 3 * m)).view(r, o, 3, m)
+        return q, k
+
+    @staticmethod
+    def backward(ctx, grad):
+        with torch.autocast(grad.device.type, enabled=False):
+            return _PointLinAct._backward(ctx, grad)
+
+    @staticmethod
+    def _backward(ctx, grad):
+        y, w, w_dir, bias = ctx.saved_tensors
+        act, chunk = ctx.act, ctx.chunk
+        b, c, _, m = y.shape
+        o = w.shape[0]
+        grad = grad.contiguous()
+        d_w, d_dir = torch.zeros_like(w), torch.zeros_like(w_dir)
+        d_bias = None if bias is None else torch.empty_like(bias)
+        d_y = torch.empty_like(y) if ctx.needs_input_grad[0] else None
+        for s in range(0, b, chunk):
+            yc = y[s : s + chunk]
+            r = yc.shape[0]
+            q, k = _PointLinAct._qk(yc, w, w_dir, None if bias is None else bias[s : s + chunk])
+            d_q, d_k = _vn_activation_grads(q, k, grad[s : s + chunk], act)
+            d_q, d_k, q = d_q.view(r, o, 3 * m), d_k.view(r, o, 3 * m), q.view(r, o, 3 * m)
+            d_dir += torch.bmm(d_k, q.transpose(1, 2)).sum(0)
+            d_q = d_q.baddbmm_(w_dir.T.expand(r, -1, -1), d_k)  # dq + w_dirᵀ dk
+            d_w += torch.bmm(d_q, yc.view(r, c, 3 * m).transpose(1, 2)).sum(0)
+            if d_bias is not None:
+                d_bias[s : s + r] = d_q.view(r, o, 3, m).sum(-1)
+            if d_y is not None:
+                torch.bmm(w.T.expand(r, -1, -1), d_q, out=d_y[s : s + r].view(r, c, 3 * m))
+        return d_y, d_w, d_dir, d_bias, None, None
+
+
+def point_lin_act(
+    y: torch.Tensor, w: torch.Tensor, w_dir: torch.Tensor, act: Callable[[torch.Tensor], torch.Tensor],
+    bias: torch.Tensor | None = None, chunk_elems: int | None = None,
+) -> torch.Tensor:
+    """A pure-vector linear layer followed by the VN nonlinearity, on per-point features.
+
+    ``y`` [B, C, 3, *rest] -> [B, O, 3, *rest]: q = w y (+ ``bias`` [B, O, 3], one vector per sample,
+    broadcast over rest), k = w_dir q, out = :func:`vn_activation` (q, k, act). Equal to that
+    composition (a test checks it and its gradients in float64) but computed a few clouds at a time
+    in cache, keeping only ``y`` for backward (instead of q and k); this is the encoder's per-point
+    stack, elementwise-bound on [B·Ho, 32, 3, 1024] features at training batch sizes.
+    """
+    if torch.compiler.is_compiling():
+        q = _channel_matmul(w, y)
+        if bias is not None:
+            q = q + bias.reshape(*bias.shape, *([1] * (y.dim() - 3)))
+        return _vn_activation_formula(q, _channel_matmul(w_dir, q), act)
+    b, c = y.shape[:2]
+    flat = y.reshape(b, c, 3, -1).contiguous()
+    dtype = torch.promote_types(flat.dtype, w.dtype)
+    chunk = max(1, (chunk_elems or POINT_CHUNK_ELEMS) // (w.shape[0] * flat[0, 0].numel()))
+    with torch.autocast(y.device.type, enabled=False):
+        out = _PointLinAct.apply(flat.to(dtype), w.to(dtype), w_dir.to(dtype), None if bias is None else bias.to(dtype), act, chunk)
+    return out.view(b, -1, *y.shape[2:])
+
+
 # --------------------------------------------------------------------------------------------
 # 1-D (temporal) layers on [B, C, 3, L]: the same bias-free convolution for x, y and z.
 # --------------------------------------------------------------------------------------------
@@ -410,6 +517,63 @@ def _fold_xyz(x: torch.Tensor) -> torch.Tensor:
 def _unfold_xyz(y: torch.Tensor, batch: int) -> torch.Tensor:
     """[B*3, C, L] -> [B, C, 3, L]."""
     return y.reshape(batch, 3, y.shape[1], y.shape[2]).transpose(1, 2)
+
+
+def _tap_ranges(length: int, k: int, stride: int, pad: int) -> tuple[int, list[tuple[int, int, int]]]:
+    """Output length L' and, per kernel tap j, (t_lo, t_hi, src): outputs t_lo..t_hi-1 read the
+    input at src, src + stride, ... (the other outputs of that tap fall into the zero padding)."""
+    out_len = (length + 2 * pad - k) // stride + 1
+    ranges = []
+    for j in range(k):
+        t_lo = max(0, -((j - pad) // stride))  # first t with t*stride + j - pad >= 0
+        t_hi = min(out_len, (length - 1 + pad - j) // stride + 1)
+        ranges.append((t_lo, max(t_lo, t_hi), t_lo * stride + j - pad))
+    return out_len, ranges
+
+
+class _Im2Col(torch.autograd.Function):
+    """Columns of a per-coordinate 1-D convolution (see :func:`im2col`), with a backward that adds
+    each tap's gradient into place (``Tensor.unfold``'s generic backward is several times slower on
+    CPU for these short sequences)."""
+
+    @staticmethod
+    def forward(ctx, x, k, stride, pad):
+        b, c, _, length = x.shape
+        out_len, ranges = _tap_ranges(length, k, stride, pad)
+        xt = x.transpose(0, 1)  # [C, B, 3, L], a view
+        cols = x.new_empty(c, k, b, 3, out_len)
+        for j, (lo, hi, src) in enumerate(ranges):
+            n = hi - lo
+            if n:
+                cols[:, j, :, :, lo:hi] = xt[..., src : src + stride * (n - 1) + 1 : stride]
+            cols[:, j, :, :, :lo] = 0
+            cols[:, j, :, :, hi:] = 0
+        ctx.meta = (x.shape, ranges, stride)
+        return cols.view(c * k, b * 3 * out_len)
+
+    @staticmethod
+    def backward(ctx, grad):
+        shape, ranges, stride = ctx.meta
+        b, c, _, length = shape
+        k = len(ranges)
+        g = grad.reshape(c, k, b, 3, -1)
+        dx = grad.new_zeros(shape)
+        dxt = dx.transpose(0, 1)
+        for j, (lo, hi, src) in enumerate(ranges):
+            n = hi - lo
+            if n:
+                dxt[..., src : src + stride * (n - 1) + 1 : stride] += g[:, j, :, :, lo:hi]
+        return dx, None, None, None
+
+
+def im2col(x: torch.Tensor, k: int, stride: int = 1, pad: int = 0) -> torch.Tensor:
+    """x [B, C, 3, L] -> columns [C*k, B*3*L'] with row (c, j) holding x[:, c, :, t*stride + j - pad]
+    (zero outside 0..L-1), so that ``conv.weight.reshape(O, C*k) @ columns`` is the convolution."""
+    if torch.compiler.is_compiling():  # the compiler fuses the plain unfold and derives its backward
+        b, c = x.shape[:2]
+        windows = F.pad(x, (pad, pad)).unfold(-1, k, stride)  # [B, C, 3, L', k]
+        return windows.permute(1, 4, 0, 2, 3).reshape(c * k, -1)
+    return _Im2Col.apply(x, k, stride, pad)
 
 
 class VecDownsample1d(nn.Module):
@@ -432,13 +596,11 @@ class VecDownsample1d(nn.Module):
         if k == 1 and self.conv.stride[0] == 1 and self.conv.padding[0] == 0:
             return _channel_matmul(weight[:, :, 0], x)
         b = x.shape[0]
-        pad = self.conv.padding[0]
-        windows = F.pad(x, (pad, pad)).unfold(-1, k, self.conv.stride[0])  # [B, C, 3, L', k]
-        length = windows.shape[3]
+        cols = im2col(x, k, self.conv.stride[0], self.conv.padding[0])  # [C*k, B*3*L']
+        length = cols.shape[1] // (3 * b)
         # The weight is the left operand, untransposed: at batch 1 (inference) these products
         # stream the weights, and MKL reads a row-major left operand faster than a transposed
         # right one (about 13 % of a DDIM-8 chunk; training is unaffected).
-        cols = windows.permute(1, 4, 0, 2, 3).reshape(in_ch * k, b * 3 * length)
         out = weight.reshape(out_ch, in_ch * k) @ cols  # [O, B*3*L']
         return out.view(out_ch, b, 3, length).transpose(0, 1)
 
