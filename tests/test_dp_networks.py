@@ -159,7 +159,32 @@ def test_encoder_matches_conv1d_definition():
         x = relu(glob(torch.cat([x, g], dim=1)))
         feats.append(x)
     ref = enc.conv_out(torch.cat(feats, dim=1)).max(dim=2).values
-    assert torch.allclose(enc(pc), ref, atol=1e-12)
+    out = enc(pc)
+    assert torch.allclose(out, ref, atol=1e-12)
+    weight = torch.randn_like(ref)
+    grads = torch.autograd.grad((out * weight).sum(), list(enc.parameters()))
+    ref_grads = torch.autograd.grad((ref * weight).sum(), list(enc.parameters()))
+    for a, b in zip(grads, ref_grads):
+        assert torch.allclose(a, b, atol=1e-10)
+
+
+@pytest.mark.parametrize("k,stride,pad", [(5, 1, 2), (3, 2, 1), (1, 1, 0)])
+def test_gemm_conv1d_equals_conv1d_with_gradients(k, stride, pad):
+    from equibot.nn.conv1d import GemmConv1d
+
+    torch.manual_seed(0)
+    conv = torch.nn.Conv1d(6, 4, k, stride, pad).double()
+    gemm = GemmConv1d(6, 4, k, stride, pad).double()
+    gemm.load_state_dict(conv.state_dict())
+    x = torch.randn(3, 6, 16, dtype=torch.float64, requires_grad=True)
+    ref, out = conv(x), gemm(x)
+    assert out.shape == ref.shape and torch.allclose(out, ref, atol=1e-12)
+    weight = torch.randn_like(ref)
+    for a, b in zip(torch.autograd.grad((out * weight).sum(), [x, *gemm.parameters()]),
+                    torch.autograd.grad((ref * weight).sum(), [x, *conv.parameters()])):
+        assert torch.allclose(a, b, atol=1e-10)
+    with pytest.raises(ValueError, match="groups=1"):
+        GemmConv1d(6, 4, 3, groups=2)
 
 
 def test_encoder_permutation_invariant():

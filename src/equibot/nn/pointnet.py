@@ -77,12 +77,18 @@ class PointNetEncoder(nn.Module):
             raise ValueError(
                 f"expected pc of shape [B, N, {self.in_dim}], got {tuple(pc.shape)}"
             )
+        # The concatenations of the architecture ([x, pooled] before each global layer, the L
+        # outputs before conv_out) are never built: a linear map of a concatenation is the sum of
+        # its blocks' maps, and the pooled block is one row per cloud, broadcast over the points.
+        # This halves the global layers' products and avoids [B, N, L·h] tensors.
+        h = self.hidden_dim
         x = F.relu(_pointwise(self.conv_in, pc))  # [B, N, h]
-        feats = []
-        for local, glob in zip(self.layers, self.global_layers):
+        out = None
+        for i, (local, glob) in enumerate(zip(self.layers, self.global_layers)):
             x = F.relu(_pointwise(local, x))  # [B, N, h]
-            g = x.amax(dim=1, keepdim=True).expand_as(x)  # [B, N, h]
-            x = F.relu(_pointwise(glob, torch.cat([x, g], dim=-1)))  # [B, N, h]
-            feats.append(x)
-        x = _pointwise(self.conv_out, torch.cat(feats, dim=-1))  # [B, N, c]
-        return x.amax(dim=1)  # [B, c]
+            w = glob.weight.squeeze(-1)  # [h, 2h]: columns for x, then for the pooled x
+            pooled = F.linear(x.amax(dim=1, keepdim=True), w[:, h:], glob.bias)  # [B, 1, h]
+            x = F.relu(F.linear(x, w[:, :h]) + pooled)  # [B, N, h]
+            part = F.linear(x, self.conv_out.weight.squeeze(-1)[:, i * h : (i + 1) * h])  # [B, N, c]
+            out = part if out is None else out.add_(part)
+        return (out + self.conv_out.bias).amax(dim=1)  # [B, c]

@@ -6,7 +6,9 @@ so a reference checkpoint loads after stripping the ``noise_pred_net.`` prefix.
 
 Layouts: at the boundary of :class:`ConditionalUnet1D` the action sequence is
 [B, T, C] (time second, action dims last); every block inside works on
-[B, C, T] (channels second, time last), as ``nn.Conv1d`` expects.
+[B, C, T] (channels second, time last), as ``nn.Conv1d`` expects. The convolutions are
+:class:`~equibot.nn.conv1d.GemmConv1d` (``nn.Conv1d`` parameters, computed as im2col + one
+matrix product, much faster in training for these short sequences).
 """
 
 from __future__ import annotations
@@ -16,6 +18,8 @@ from typing import Sequence, Union
 
 import torch
 from torch import nn
+
+from .conv1d import GemmConv1d
 
 __all__ = [
     "SinusoidalPosEmb",
@@ -58,7 +62,7 @@ class Conv1dBlock(nn.Module):
     def __init__(self, inp_channels: int, out_channels: int, kernel_size: int, n_groups: int = 8) -> None:
         super().__init__()
         self.block = nn.Sequential(
-            nn.Conv1d(inp_channels, out_channels, kernel_size, padding=kernel_size // 2),
+            GemmConv1d(inp_channels, out_channels, kernel_size, padding=kernel_size // 2),
             nn.GroupNorm(n_groups, out_channels),
             nn.Mish(),
         )
@@ -72,7 +76,7 @@ class Downsample1d(nn.Module):
 
     def __init__(self, dim: int) -> None:
         super().__init__()
-        self.conv = nn.Conv1d(dim, dim, 3, 2, 1)
+        self.conv = GemmConv1d(dim, dim, 3, 2, 1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.conv(x)
@@ -120,7 +124,7 @@ class ConditionalResidualBlock1D(nn.Module):
         cond_channels = 2 * out_channels if cond_predict_scale else out_channels
         self.cond_encoder = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, cond_channels))
         self.residual_conv = (
-            nn.Conv1d(in_channels, out_channels, 1) if in_channels != out_channels else nn.Identity()
+            GemmConv1d(in_channels, out_channels, 1) if in_channels != out_channels else nn.Identity()
         )
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
@@ -223,7 +227,7 @@ class ConditionalUnet1D(nn.Module):
         start_dim = down_dims[0]
         self.final_conv = nn.Sequential(
             Conv1dBlock(start_dim, start_dim, kernel_size=kernel_size, n_groups=n_groups),
-            nn.Conv1d(start_dim, input_dim, 1),
+            GemmConv1d(start_dim, input_dim, 1),
         )
 
     def forward(

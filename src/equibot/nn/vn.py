@@ -21,6 +21,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .conv1d import im2col
+
 # F.normalize's default eps: a vector shorter than this is treated as zero (direction 0).
 NORM_EPS = 1e-12
 
@@ -517,63 +519,6 @@ def _fold_xyz(x: torch.Tensor) -> torch.Tensor:
 def _unfold_xyz(y: torch.Tensor, batch: int) -> torch.Tensor:
     """[B*3, C, L] -> [B, C, 3, L]."""
     return y.reshape(batch, 3, y.shape[1], y.shape[2]).transpose(1, 2)
-
-
-def _tap_ranges(length: int, k: int, stride: int, pad: int) -> tuple[int, list[tuple[int, int, int]]]:
-    """Output length L' and, per kernel tap j, (t_lo, t_hi, src): outputs t_lo..t_hi-1 read the
-    input at src, src + stride, ... (the other outputs of that tap fall into the zero padding)."""
-    out_len = (length + 2 * pad - k) // stride + 1
-    ranges = []
-    for j in range(k):
-        t_lo = max(0, -((j - pad) // stride))  # first t with t*stride + j - pad >= 0
-        t_hi = min(out_len, (length - 1 + pad - j) // stride + 1)
-        ranges.append((t_lo, max(t_lo, t_hi), t_lo * stride + j - pad))
-    return out_len, ranges
-
-
-class _Im2Col(torch.autograd.Function):
-    """Columns of a per-coordinate 1-D convolution (see :func:`im2col`), with a backward that adds
-    each tap's gradient into place (``Tensor.unfold``'s generic backward is several times slower on
-    CPU for these short sequences)."""
-
-    @staticmethod
-    def forward(ctx, x, k, stride, pad):
-        b, c, _, length = x.shape
-        out_len, ranges = _tap_ranges(length, k, stride, pad)
-        xt = x.transpose(0, 1)  # [C, B, 3, L], a view
-        cols = x.new_empty(c, k, b, 3, out_len)
-        for j, (lo, hi, src) in enumerate(ranges):
-            n = hi - lo
-            if n:
-                cols[:, j, :, :, lo:hi] = xt[..., src : src + stride * (n - 1) + 1 : stride]
-            cols[:, j, :, :, :lo] = 0
-            cols[:, j, :, :, hi:] = 0
-        ctx.meta = (x.shape, ranges, stride)
-        return cols.view(c * k, b * 3 * out_len)
-
-    @staticmethod
-    def backward(ctx, grad):
-        shape, ranges, stride = ctx.meta
-        b, c, _, length = shape
-        k = len(ranges)
-        g = grad.reshape(c, k, b, 3, -1)
-        dx = grad.new_zeros(shape)
-        dxt = dx.transpose(0, 1)
-        for j, (lo, hi, src) in enumerate(ranges):
-            n = hi - lo
-            if n:
-                dxt[..., src : src + stride * (n - 1) + 1 : stride] += g[:, j, :, :, lo:hi]
-        return dx, None, None, None
-
-
-def im2col(x: torch.Tensor, k: int, stride: int = 1, pad: int = 0) -> torch.Tensor:
-    """x [B, C, 3, L] -> columns [C*k, B*3*L'] with row (c, j) holding x[:, c, :, t*stride + j - pad]
-    (zero outside 0..L-1), so that ``conv.weight.reshape(O, C*k) @ columns`` is the convolution."""
-    if torch.compiler.is_compiling():  # the compiler fuses the plain unfold and derives its backward
-        b, c = x.shape[:2]
-        windows = F.pad(x, (pad, pad)).unfold(-1, k, stride)  # [B, C, 3, L', k]
-        return windows.permute(1, 4, 0, 2, 3).reshape(c * k, -1)
-    return _Im2Col.apply(x, k, stride, pad)
 
 
 class VecDownsample1d(nn.Module):

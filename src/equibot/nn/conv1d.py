@@ -1,0 +1,95 @@
+"""1-D convolutions over short sequences as im2col + one matrix product.
+
+Tensor layout: ``x`` [B, C, D, L] — channels, then D rows that share the kernel (D = 3 for the xyz
+coordinates of vector features, 1 for plain features), time last.
+
+For the U-Nets' sequences (L = 4..16) and their channel widths (up to 2048), one GEMM
+``W [O, C·k] @ columns [C·k, B·D·L']`` is several times faster on CPU than the convolution kernels
+in training (``convolution_backward`` for L = 4 runs at a fraction of the GEMM rate), and at batch 1
+the untransposed weight on the left streams fastest. The columns come from :func:`im2col`, whose
+backward adds each tap's gradient into place.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+def _tap_ranges(length: int, k: int, stride: int, pad: int) -> tuple[int, list[tuple[int, int, int]]]:
+    """Output length L' and, per kernel tap j, (t_lo, t_hi, src): outputs t_lo..t_hi-1 read the
+    input at src, src + stride, ... (the other outputs of that tap fall into the zero padding)."""
+    out_len = (length + 2 * pad - k) // stride + 1
+    ranges = []
+    for j in range(k):
+        t_lo = max(0, -((j - pad) // stride))  # first t with t*stride + j - pad >= 0
+        t_hi = min(out_len, (length - 1 + pad - j) // stride + 1)
+        ranges.append((t_lo, max(t_lo, t_hi), t_lo * stride + j - pad))
+    return out_len, ranges
+
+
+class _Im2Col(torch.autograd.Function):
+    """Columns of a 1-D convolution (see :func:`im2col`), with a backward that adds
+    each tap's gradient into place (``Tensor.unfold``'s generic backward is several times slower on
+    CPU for these short sequences)."""
+
+    @staticmethod
+    def forward(ctx, x, k, stride, pad):
+        b, c, d, length = x.shape
+        out_len, ranges = _tap_ranges(length, k, stride, pad)
+        xt = x.transpose(0, 1)  # [C, B, D, L], a view
+        cols = x.new_empty(c, k, b, d, out_len)
+        for j, (lo, hi, src) in enumerate(ranges):
+            n = hi - lo
+            if n:
+                cols[:, j, :, :, lo:hi] = xt[..., src : src + stride * (n - 1) + 1 : stride]
+            cols[:, j, :, :, :lo] = 0
+            cols[:, j, :, :, hi:] = 0
+        ctx.meta = (x.shape, ranges, stride)
+        return cols.view(c * k, b * d * out_len)
+
+    @staticmethod
+    def backward(ctx, grad):
+        shape, ranges, stride = ctx.meta
+        b, c, d, length = shape
+        k = len(ranges)
+        g = grad.reshape(c, k, b, d, -1)
+        dx = grad.new_zeros(shape)
+        dxt = dx.transpose(0, 1)
+        for j, (lo, hi, src) in enumerate(ranges):
+            n = hi - lo
+            if n:
+                dxt[..., src : src + stride * (n - 1) + 1 : stride] += g[:, j, :, :, lo:hi]
+        return dx, None, None, None
+
+
+def im2col(x: torch.Tensor, k: int, stride: int = 1, pad: int = 0) -> torch.Tensor:
+    """x [B, C, D, L] -> columns [C*k, B*D*L'] with row (c, j) holding x[:, c, :, t*stride + j - pad]
+    (zero outside 0..L-1), so that ``conv.weight.reshape(O, C*k) @ columns`` is the convolution
+    over L, applied alike to each of the D rows (D = 3 for vector features, 1 for plain ones)."""
+    if torch.compiler.is_compiling():  # the compiler fuses the plain unfold and derives its backward
+        c = x.shape[1]
+        windows = F.pad(x, (pad, pad)).unfold(-1, k, stride)  # [B, C, D, L', k]
+        return windows.permute(1, 4, 0, 2, 3).reshape(c * k, -1)
+    return _Im2Col.apply(x, k, stride, pad)
+
+
+class GemmConv1d(nn.Conv1d):
+    """``nn.Conv1d`` (same parameters and names) computed as im2col + one matrix product.
+
+    x [B, C, L] -> [B, O, L']; groups and dilation are not supported (the U-Nets use neither).
+    """
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        if self.groups != 1 or self.dilation != (1,) or self.padding_mode != "zeros" or isinstance(self.padding, str):
+            raise ValueError("GemmConv1d supports groups=1, dilation=1 and numeric zero padding only")
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        out_ch, in_ch, k = self.weight.shape
+        b = x.shape[0]
+        cols = im2col(x[:, :, None], k, self.stride[0], self.padding[0])  # [C*k, B*L']
+        weight = self.weight.reshape(out_ch, in_ch * k)
+        out = weight @ cols if self.bias is None else torch.addmm(self.bias[:, None], weight, cols)
+        return out.view(out_ch, b, -1).transpose(0, 1)  # [B, O, L']
