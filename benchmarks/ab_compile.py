@@ -45,8 +45,10 @@ def main() -> None:
     import torch
 
     from equibot import DiffusionPolicy, DiffusionPolicyConfig, EquiBotConfig, EquiBotPolicy
+    from equibot.runtime import retain_freed_memory
     from equibot.training import EMA, _adamw
 
+    retain_freed_memory()  # as the trainer does
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     if args.policy == "equibot":

@@ -86,8 +86,10 @@ def run_job(job: dict) -> dict:
     """One measurement, in this process."""
     import torch
 
+    from equibot.runtime import retain_freed_memory
     from equibot.training import EMA, _adamw
 
+    retain_freed_memory()  # as the trainer does: freed activations are reused, not page-faulted in again
     torch.set_num_threads(job["threads"])
     torch.manual_seed(0)
     overrides = {}

@@ -1,17 +1,17 @@
-"""How fast can one action chunk be at batch 1? A memory-bandwidth floor (a benchmark, not a test).
+"""How fast can one action chunk be at batch 1? A floor from bandwidth and arithmetic (a benchmark, not a test).
 
-At batch 1 a denoising step does little arithmetic per weight (each weight meets 3·L columns,
-L = 4..16), so its time is bounded below by reading the U-Net's weights once from memory. This
-script measures, in one process with ``--threads`` threads:
+A chunk is the encoder (once), the FiLM pass (EquiBot: the conditioning of all K denoising steps
+at once) and K denoising steps. At batch 1 a step does little arithmetic per weight (each weight
+meets 3·L columns, L = 4..16), so a step can be no faster than the larger of
 
-* the bytes of weights a denoising step reads (the U-Net without its FiLM layers, whose outputs are
-  computed once per chunk for all steps),
-* the machine's streaming read bandwidth (median time of ``tensor.sum()`` over a buffer much larger
-  than the weights, so that the caches do not help),
-* the encoder's time for one observation (it runs once per chunk),
+* reading its weights once from memory (bytes / streaming read bandwidth), and
+* doing its matrix products at the machine's peak (counted FLOPs / the GFLOP/s of a large square
+  fp32 product on the same threads).
 
-and prints ``encoder + K x bytes / bandwidth``: no implementation that reads every weight once per
-step can beat it. Example (what benchmarks/README.md quotes)::
+This script measures, in one process with ``--threads`` threads: the bandwidth (median time of
+``tensor.sum()`` over a buffer much larger than the weights), the peak product rate, and for each
+policy the bytes and FLOPs of the FiLM pass and of one step next to their measured times, then
+prints ``encoder + FiLM floor + K x step floor``. Example (what benchmarks/README.md quotes)::
 
     python benchmarks/latency_floor.py --threads 1 --out benchmarks/results-latency-floor.md
 """
@@ -42,32 +42,67 @@ def main() -> None:
     bandwidth = buf.numel() * 4 / median_time(buf.sum, args.repeats, warmup=1)  # bytes / s
     del buf
 
+    square = torch.randn(2048, 2048)
+    peak_flops = 2 * 2048**3 / median_time(lambda: square @ square, args.repeats, warmup=1)  # FLOP / s
+
+    def counted_flops(fn) -> float:
+        from torch.utils.flop_counter import FlopCounterMode
+
+        with FlopCounterMode(display=False) as counter:
+            fn()
+        return counter.get_total_flops()
+
+    def floor(nbytes: float, flops: float) -> float:
+        return max(nbytes / bandwidth, flops / peak_flops)
+
     rows = []
-    for name, policy in (("equibot", EquiBotPolicy(EquiBotConfig.preset("reference"))),
-                         ("dp", DiffusionPolicy(DiffusionPolicyConfig.preset("reference")))):
+    for name, policy in (("equibot", EquiBotPolicy(EquiBotConfig.preset("reference", noise_scheduler="ddim", num_inference_steps=8))),
+                         ("dp", DiffusionPolicy(DiffusionPolicyConfig.preset("reference", noise_scheduler="ddim", num_inference_steps=8)))):
         policy.eval()
         cfg = policy.config
-        step_bytes = sum(p.numel() * p.element_size() for n, p in policy.noise_pred_net.named_parameters()
-                         if "cond_encoder" not in n)
+        weights = dict(policy.noise_pred_net.named_parameters())
+        film_bytes = sum(p.numel() * p.element_size() for n, p in weights.items() if "cond_encoder" in n)
+        step_bytes = sum(p.numel() * p.element_size() for n, p in weights.items() if "cond_encoder" not in n)
         pc = torch.randn(1, cfg.obs_horizon, cfg.num_points, 3)
         state = torch.randn(1, cfg.obs_horizon, cfg.state_layout.size)
+        x = torch.randn(1, cfg.pred_horizon, cfg.action_layout.size)
         with torch.no_grad():
+            ctx = policy._encode(pc, state)
+            policy.noise_scheduler.set_timesteps(8)
+            timesteps = policy.noise_scheduler.timesteps
+            sampling_ctx = policy._prepare_sampling(ctx, timesteps)
+            precomputed = "film" in sampling_ctx
+            if not precomputed:  # the FiLM layers run inside every step
+                step_bytes, film_bytes = step_bytes + film_bytes, 0
             encoder_s = median_time(lambda: policy._encode(pc, state), args.repeats, warmup=1)
-        step_floor = step_bytes / bandwidth
-        rows.append((name, step_bytes, encoder_s, step_floor))
+            film_s = median_time(lambda: policy._prepare_sampling(ctx, timesteps), args.repeats, warmup=1) if precomputed else 0.0
+            step_s = median_time(lambda: policy._predict_noise(x, timesteps[0], sampling_ctx), args.repeats, warmup=1)
+            film_flops = counted_flops(lambda: policy._prepare_sampling(ctx, timesteps)) if precomputed else 0.0
+            step_flops = counted_flops(lambda: policy._predict_noise(x, timesteps[0], sampling_ctx))
+        rows.append(dict(name=name, encoder_s=encoder_s, film_s=film_s, step_s=step_s,
+                         film_bytes=film_bytes, film_flops=film_flops, film_floor=floor(film_bytes, film_flops),
+                         step_bytes=step_bytes, step_flops=step_flops, step_floor=floor(step_bytes, step_flops)))
 
     lines = [
         f"Conditions: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
-        f"{args.threads} thread(s), fp32, medians of {args.repeats} runs, {date.today()}.",
+        f"{args.threads} thread(s), fp32, batch 1, medians of {args.repeats} runs, {date.today()}.",
         "",
-        f"Streaming read bandwidth: {bandwidth / 1e9:.1f} GB/s (sum over a {args.buffer_gib:g} GiB buffer).",
+        f"Streaming read bandwidth: {bandwidth / 1e9:.1f} GB/s (sum over a {args.buffer_gib:g} GiB buffer); "
+        f"peak product rate: {peak_flops / 1e9:.0f} GFLOP/s (2048 x 2048 fp32 matrix product).",
         "",
-        "| policy | weights read per denoising step | encoder, once per chunk | step floor | DDIM-8 chunk floor | DDPM-100 chunk floor |",
-        "|---|---:|---:|---:|---:|---:|",
+        "| policy | encoder, once (measured) | FiLM pass for 8 steps: weights, GFLOP, floor, measured "
+        "| denoising step: weights, GFLOP, floor, measured | DDIM-8 chunk: floor, sum of measured parts |",
+        "|---|---:|---|---|---|",
     ]
-    for name, step_bytes, encoder_s, step_floor in rows:
-        lines.append(f"| {name} | {step_bytes / 1e6:.0f} MB | {encoder_s * 1e3:.0f} ms | {step_floor * 1e3:.1f} ms | "
-                     f"{(encoder_s + 8 * step_floor) * 1e3:.0f} ms | {encoder_s + 100 * step_floor:.2f} s |")
+    for r in rows:
+        film = (f"{r['film_bytes'] / 1e6:.0f} MB, {r['film_flops'] / 1e9:.2f}, {r['film_floor'] * 1e3:.1f} ms, "
+                f"{r['film_s'] * 1e3:.1f} ms") if r["film_bytes"] else "– (inside each step)"
+        step = (f"{r['step_bytes'] / 1e6:.0f} MB, {r['step_flops'] / 1e9:.2f}, {r['step_floor'] * 1e3:.1f} ms, "
+                f"{r['step_s'] * 1e3:.1f} ms")
+        chunk_floor = r["encoder_s"] + r["film_floor"] + 8 * r["step_floor"]
+        chunk_measured = r["encoder_s"] + r["film_s"] + 8 * r["step_s"]
+        lines.append(f"| {r['name']} | {r['encoder_s'] * 1e3:.0f} ms | {film} | {step} | "
+                     f"{chunk_floor * 1e3:.0f} ms, {chunk_measured * 1e3:.0f} ms |")
     publish_table("\n".join(lines), args.out, "latency_floor.py")
 
 

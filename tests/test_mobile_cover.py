@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 
 pytest.importorskip("pybullet")
-from scipy.spatial import Delaunay, cKDTree  # noqa: E402
+from scipy.spatial import Delaunay  # noqa: E402
 
 from equibot.envs.mobile.cover import ObjectCoveringEnv, box_coverage, generate_episode  # noqa: E402
-from equibot.envs.ood import SceneTransform, get_setup  # noqa: E402
+from equibot.envs.ood import SceneTransform  # noqa: E402
 from equibot.experts.mobile import generate_episode as generate_mobile_episode  # noqa: E402
 
 LO, HI = np.zeros(3), np.array([0.10, 0.07, 0.05])

@@ -152,7 +152,6 @@ def test_positive_z_velocity_raises_eef(can_env):
 
 # ------------------------------------------------------------------------------- OOD scenes
 from equibot.envs.ood import SceneTransform  # noqa: E402
-from equibot.geometry import SIM3  # noqa: E402
 
 
 def _transform(yaw=0.0, scale=1.0, offset=(0.0, 0.0, 0.0), env=None):

@@ -121,3 +121,17 @@ def test_compiled_training_matches_eager_and_saves_loadable_checkpoints(store, t
     run = tmp_path / "compiled"
     policy = load_policy(run / "checkpoints" / (run / "checkpoints" / "latest").read_text())
     assert isinstance(policy, EquiBotPolicy)
+
+
+def test_retain_freed_memory_applies_on_glibc_and_can_be_turned_off(monkeypatch):
+    import sys
+
+    from equibot.runtime import retain_freed_memory
+
+    if sys.platform.startswith("linux"):
+        import platform
+
+        if platform.libc_ver()[0] == "glibc":
+            assert retain_freed_memory() is True
+    monkeypatch.setenv("EQUIBOT_MALLOC", "default")
+    assert retain_freed_memory() is False

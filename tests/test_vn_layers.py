@@ -151,7 +151,8 @@ def test_pooled_global_layer_matches_concatenation():
     layer = VecLinNormAct(16, 8, F.relu).double()
     y = torch.randn(2, 8, 3, 20, dtype=torch.float64)
     slow = layer(torch.cat([y, y.mean(-1, keepdim=True).expand_as(y)], dim=1))[0]
-    assert rel_err(lin_act_with_pooled(layer, y), slow) < 1e-12
+    out, pooled = lin_act_with_pooled(layer, y)
+    assert rel_err(out, slow) < 1e-12 and rel_err(pooled, slow.mean(-1)) < 1e-12
 
 
 def test_hand_written_vn_backward_matches_autograd():
@@ -181,17 +182,24 @@ def test_fused_point_layer_matches_composition_with_gradients():
             bias = torch.randn(5, 4, 3, dtype=torch.float64, requires_grad=True) if with_bias else None
             params = [y, w, w_dir] + ([bias] if with_bias else [])
             slow = _point_layer_composition(y, w, w_dir, act, bias)
-            weight = torch.randn_like(slow)
-            slow_grads = torch.autograd.grad((slow * weight).sum(), params)
+            weight, weight_pooled = torch.randn_like(slow), torch.randn_like(slow[..., 0])
+
+            def losses(out, pooled):
+                # the output alone, the pooled output alone, both
+                return [(out * weight).sum(), (pooled * weight_pooled).sum(),
+                        (out * weight).sum() + (pooled * weight_pooled).sum()]
+
+            slow_grads = [torch.autograd.grad(loss, params, retain_graph=True) for loss in losses(slow, slow.mean(-1))]
             # one cloud per chunk, two per chunk (ragged last chunk), everything in one chunk
             for chunk_elems in (1, 2 * 4 * 3 * 7, 10**9):
-                fast = point_lin_act(y, w, w_dir, act, bias=bias, chunk_elems=chunk_elems)
-                assert rel_err(fast, slow) < 1e-12
-                for a, b in zip(torch.autograd.grad((fast * weight).sum(), params), slow_grads):
-                    assert rel_err(a, b) < 1e-10
+                fast, pooled = point_lin_act(y, w, w_dir, act, bias=bias, chunk_elems=chunk_elems)
+                assert rel_err(fast, slow) < 1e-12 and rel_err(pooled, slow.mean(-1)) < 1e-12
+                for loss, expected in zip(losses(fast, pooled), slow_grads):
+                    for a, b in zip(torch.autograd.grad(loss, params, retain_graph=True), expected):
+                        assert rel_err(a, b) < 1e-10
             # no gradient for the input: the parameters' still match
-            fast = point_lin_act(y.detach(), w, w_dir, act, bias=bias, chunk_elems=1)
-            for a, b in zip(torch.autograd.grad((fast * weight).sum(), params[1:]), slow_grads[1:]):
+            fast, pooled = point_lin_act(y.detach(), w, w_dir, act, bias=bias, chunk_elems=1)
+            for a, b in zip(torch.autograd.grad(losses(fast, pooled)[2], params[1:]), slow_grads[2][1:]):
                 assert rel_err(a, b) < 1e-10
 
 
@@ -203,7 +211,7 @@ def test_fused_point_layer_check_has_teeth():
     y = torch.randn(3, 6, 3, 7, dtype=torch.float64)
     w, w_dir = torch.randn(4, 6, dtype=torch.float64), torch.randn(4, 4, dtype=torch.float64)
     q = _channel_matmul(w, y)
-    assert rel_err(point_lin_act(y, w, w_dir, F.relu), vn_activation(q, q, F.relu)) > 1e-2
+    assert rel_err(point_lin_act(y, w, w_dir, F.relu)[0], vn_activation(q, q, F.relu)) > 1e-2
 
 
 def test_fused_point_layer_is_equivariant():
@@ -212,9 +220,9 @@ def test_fused_point_layer_is_equivariant():
     y = torch.randn(2, 6, 3, 9, dtype=torch.float64)
     w, w_dir = torch.randn(4, 6, dtype=torch.float64), torch.randn(4, 4, dtype=torch.float64)
     bias = torch.randn(2, 4, 3, dtype=torch.float64)
-    out = point_lin_act(y, w, w_dir, F.relu, bias=bias)
-    out_r = point_lin_act(rotate_channels(y, R), w, w_dir, F.relu, bias=rotate_channels(bias, R))
-    assert rel_err(out_r, rotate_channels(out, R)) < TOL
+    out, pooled = point_lin_act(y, w, w_dir, F.relu, bias=bias)
+    out_r, pooled_r = point_lin_act(rotate_channels(y, R), w, w_dir, F.relu, bias=rotate_channels(bias, R))
+    assert rel_err(out_r, rotate_channels(out, R)) < TOL and rel_err(pooled_r, rotate_channels(pooled, R)) < TOL
 
 
 @pytest.mark.parametrize("length,k,stride,pad", [(16, 5, 1, 2), (16, 3, 2, 1), (5, 3, 2, 1), (4, 5, 1, 2), (1, 5, 1, 2), (8, 1, 1, 0)])

@@ -178,6 +178,10 @@ class Trainer:
                  resume: bool = False, fit_normalization: bool = True, progress: bool = True):
         from accelerate import Accelerator, DistributedDataParallelKwargs
 
+        from .runtime import retain_freed_memory
+
+        # Reuse freed activations instead of page-faulting fresh memory every step (equibot.runtime).
+        retain_freed_memory()
         self.config, self.dataset, self.run_dir = config, dataset, Path(run_dir)
         pc = policy.config
         if dataset.obs_horizon != pc.obs_horizon or dataset.pred_horizon != pc.pred_horizon:

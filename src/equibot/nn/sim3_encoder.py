@@ -38,14 +38,15 @@ def edge_features(x: torch.Tensor, k: int) -> torch.Tensor:
     return torch.stack([cross, nbrs - xi, xi], dim=3)  # [B, N, k, 3ch, 3]
 
 
-def lin_act_with_pooled(layer: VecLinNormAct, y: torch.Tensor) -> torch.Tensor:
+def lin_act_with_pooled(layer: VecLinNormAct, y: torch.Tensor, y_mean: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """``layer(cat[y, mean_N(y) broadcast])`` without building the concatenation.
 
-    y [B, h, 3, N] -> [B, h_out, 3, N]. The linear part splits as W_local·y + W_global·mean(y).
+    y [B, h, 3, N] (and its mean over N, [B, h, 3], if the caller has it) -> (out [B, h_out, 3, N],
+    out's mean over N). The linear part splits as W_local·y + W_global·mean(y).
     """
     h = y.shape[1]
     w = layer.lin.weight
-    pooled = _channel_matmul(w[:, h:], y.mean(dim=-1))  # [B, h_out, 3], one vector per cloud
+    pooled = _channel_matmul(w[:, h:], y.mean(dim=-1) if y_mean is None else y_mean)  # [B, h_out, 3]
     return point_lin_act(y, w[:, :h], layer.act.lin_dir.weight, layer.act_fn, bias=pooled)
 
 
@@ -73,14 +74,17 @@ class VecPointNet(nn.Module):
         feats = edge_features(x, self.knn)
         # conv_in on every edge, averaged over the k neighbours: [B, h, 3, N]
         y = edge_lin_act_mean(feats, self.conv_in).permute(0, 2, 3, 1).contiguous()
-        outs = []
+        outs, means = [], []
         for local, glob in zip(self.layers, self.global_layers):
-            y = lin_act_with_pooled(glob, local(y)[0])
+            y_local, y_local_mean = point_lin_act(y, local.lin.weight, local.act.lin_dir.weight, local.act_fn)
+            y, y_mean = lin_act_with_pooled(glob, y_local, y_local_mean)
             outs.append(y)
+            means.append(y_mean)
         if return_per_point:
             per_point = self.conv_out(torch.cat(outs, dim=1))[0]  # [B, c, 3, N]
             return per_point.mean(dim=-1), per_point
-        return self.conv_out(torch.cat([o.mean(dim=-1) for o in outs], dim=1))[0], None
+        # The mean over points commutes with the (linear) output layer.
+        return self.conv_out(torch.cat(means, dim=1))[0], None
 
 
 class SIM3Encoder(nn.Module):

@@ -234,7 +234,7 @@ class VecLinNormAct(nn.Module):
 
     def forward(self, v: torch.Tensor, s: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
         if self.lin.s_in == 0 and self.lin.s_out == 0 and self.lin.v_in >= self.lin.v_out and v.dim() > 3:
-            return point_lin_act(v, self.lin.weight, self.act.lin_dir.weight, self.act_fn), None
+            return point_lin_act(v, self.lin.weight, self.act.lin_dir.weight, self.act_fn)[0], None
         if self.lin.s_in == 0 and self.lin.v_in < self.lin.v_out:
             q = _channel_matmul(self.lin.weight, v)
             k = _channel_matmul(self.act.lin_dir.weight @ self.lin.weight, v)
@@ -417,10 +417,13 @@ class _PointLinAct(torch.autograd.Function):
     """The fused point layer of :func:`point_lin_act`, processed in chunks of whole clouds.
 
     Inputs: ``y`` [B, C, 3, M], ``w`` [O, C], ``w_dir`` [O, O], ``bias`` [B, O, 3] or None.
-    Per chunk: q = w y (+ bias), k = w_dir q, out = q + coef·k (the VN nonlinearity). Only ``y``
-    is saved (the caller's next layer keeps ``out``); the backward recomputes q and k per chunk,
-    takes (dq, dk) from :func:`_vn_activation_grads`, then dq += w_dirᵀ dk, d w_dir = Σ dk qᵀ,
-    d w = Σ dq yᵀ, d bias = Σ_M dq and dy = wᵀ dq.
+    Outputs: ``out`` [B, O, 3, M] and its mean over M, ``pooled`` [B, O, 3] (computed here so that
+    its gradient joins the output's chunk by chunk, in cache, instead of as a broadcast sum over
+    the whole feature map). Per chunk: q = w y (+ bias), k = w_dir q, out = q + coef·k (the VN
+    nonlinearity). Only ``y`` is saved (the caller's next layer keeps ``out``); the backward
+    recomputes q and k per chunk, takes (dq, dk) from :func:`_vn_activation_grads` for the output
+    gradient g + g_pooled / M, then dq += w_dirᵀ dk, d w_dir = Σ dk qᵀ, d w = Σ dq yᵀ,
+    d bias = Σ_M dq and dy = wᵀ dq.
     """
 
     # Autocast is off inside (as in _EdgeLinActMean): the layer is elementwise-bound, and its
@@ -429,12 +432,15 @@ class _PointLinAct(torch.autograd.Function):
     def forward(ctx, y, w, w_dir, bias, act, chunk):
         with torch.autocast(y.device.type, enabled=False):
             out = torch.empty(y.shape[0], w.shape[0], *y.shape[2:], dtype=y.dtype, device=y.device)
+            pooled = out.new_empty(out.shape[:3])
             for s in range(0, y.shape[0], chunk):
                 q, k = _PointLinAct._qk(y[s : s + chunk], w, w_dir, None if bias is None else bias[s : s + chunk])
-                torch.addcmul(q, _vn_coefficient(q, k, act), k, out=out[s : s + chunk])
+                o = torch.addcmul(q, _vn_coefficient(q, k, act), k, out=out[s : s + chunk])
+                torch.mean(o, dim=-1, out=pooled[s : s + chunk])
         ctx.save_for_backward(y, w, w_dir, bias)
-        ctx.act, ctx.chunk = act, chunk
-        return out
+        ctx.act, ctx.chunk, ctx.device_type = act, chunk, y.device.type
+        ctx.set_materialize_grads(False)
+        return out, pooled
 
     @staticmethod
     def _qk(y, w, w_dir, bias):
@@ -449,25 +455,32 @@ class _PointLinAct(torch.autograd.Function):
         return q, k
 
     @staticmethod
-    def backward(ctx, grad):
-        with torch.autocast(grad.device.type, enabled=False):
-            return _PointLinAct._backward(ctx, grad)
+    def backward(ctx, grad, grad_pooled):
+        with torch.autocast(ctx.device_type, enabled=False):
+            return _PointLinAct._backward(ctx, grad, grad_pooled)
 
     @staticmethod
-    def _backward(ctx, grad):
+    def _backward(ctx, grad, grad_pooled):
         y, w, w_dir, bias = ctx.saved_tensors
         act, chunk = ctx.act, ctx.chunk
         b, c, _, m = y.shape
         o = w.shape[0]
-        grad = grad.contiguous()
         d_w, d_dir = torch.zeros_like(w), torch.zeros_like(w_dir)
         d_bias = None if bias is None else torch.empty_like(bias)
         d_y = torch.empty_like(y) if ctx.needs_input_grad[0] else None
+        if grad is None and grad_pooled is None:
+            return None, None, None, None, None, None
         for s in range(0, b, chunk):
             yc = y[s : s + chunk]
             r = yc.shape[0]
             q, k = _PointLinAct._qk(yc, w, w_dir, None if bias is None else bias[s : s + chunk])
-            d_q, d_k = _vn_activation_grads(q, k, grad[s : s + chunk], act)
+            if grad_pooled is None:
+                g = grad[s : s + r]
+            else:
+                g = (grad_pooled[s : s + r] / m)[..., None].expand(r, o, 3, m)
+                if grad is not None:
+                    g = g + grad[s : s + r]
+            d_q, d_k = _vn_activation_grads(q, k, g, act)
             d_q, d_k, q = d_q.view(r, o, 3 * m), d_k.view(r, o, 3 * m), q.view(r, o, 3 * m)
             d_dir += torch.bmm(d_k, q.transpose(1, 2)).sum(0)
             d_q = d_q.baddbmm_(w_dir.T.expand(r, -1, -1), d_k)  # dq + w_dirᵀ dk
@@ -482,27 +495,31 @@ class _PointLinAct(torch.autograd.Function):
 def point_lin_act(
     y: torch.Tensor, w: torch.Tensor, w_dir: torch.Tensor, act: Callable[[torch.Tensor], torch.Tensor],
     bias: torch.Tensor | None = None, chunk_elems: int | None = None,
-) -> torch.Tensor:
+) -> tuple[torch.Tensor, torch.Tensor]:
     """A pure-vector linear layer followed by the VN nonlinearity, on per-point features.
 
-    ``y`` [B, C, 3, *rest] -> [B, O, 3, *rest]: q = w y (+ ``bias`` [B, O, 3], one vector per sample,
-    broadcast over rest), k = w_dir q, out = :func:`vn_activation` (q, k, act). Equal to that
-    composition (a test checks it and its gradients in float64) but computed a few clouds at a time
-    in cache, keeping only ``y`` for backward (instead of q and k); this is the encoder's per-point
-    stack, elementwise-bound on [B·Ho, 32, 3, 1024] features at training batch sizes.
+    ``y`` [B, C, 3, *rest] -> ``(out [B, O, 3, *rest], pooled [B, O, 3])``: q = w y (+ ``bias``
+    [B, O, 3], one vector per sample, broadcast over rest), k = w_dir q, out = :func:`vn_activation`
+    (q, k, act), and ``pooled`` = the mean of ``out`` over rest (what the encoder's global layers and
+    its output need). Equal to that composition (a test checks it and its gradients in float64) but
+    computed a few clouds at a time in cache, keeping only ``y`` for backward (instead of q and k);
+    this is the encoder's per-point stack, elementwise-bound on [B·Ho, 32, 3, 1024] features at
+    training batch sizes.
     """
     if torch.compiler.is_compiling():
         q = _channel_matmul(w, y)
         if bias is not None:
             q = q + bias.reshape(*bias.shape, *([1] * (y.dim() - 3)))
-        return _vn_activation_formula(q, _channel_matmul(w_dir, q), act)
+        out = _vn_activation_formula(q, _channel_matmul(w_dir, q), act)
+        return out, out.flatten(3).mean(-1)
     b, c = y.shape[:2]
     flat = y.reshape(b, c, 3, -1).contiguous()
     dtype = torch.promote_types(flat.dtype, w.dtype)
     chunk = max(1, (chunk_elems or POINT_CHUNK_ELEMS) // (w.shape[0] * flat[0, 0].numel()))
     with torch.autocast(y.device.type, enabled=False):
-        out = _PointLinAct.apply(flat.to(dtype), w.to(dtype), w_dir.to(dtype), None if bias is None else bias.to(dtype), act, chunk)
-    return out.view(b, -1, *y.shape[2:])
+        out, pooled = _PointLinAct.apply(flat.to(dtype), w.to(dtype), w_dir.to(dtype),
+                                         None if bias is None else bias.to(dtype), act, chunk)
+    return out.view(b, -1, *y.shape[2:]), pooled
 
 
 # --------------------------------------------------------------------------------------------

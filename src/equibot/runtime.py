@@ -1,0 +1,39 @@
+"""Process-wide settings for long CPU workloads (training, benchmarks).
+
+``retain_freed_memory()`` asks glibc's ``malloc`` to keep freed memory for reuse. By default glibc
+serves large blocks (above a threshold that adapts up to 32 MiB) with ``mmap`` and hands freed
+memory at the top of the heap back to the kernel; a training step that allocates and frees
+hundreds of MB of activations then touches fresh pages every step. On this project's development
+VM that cost up to 200,000 page faults and about 1 s per EquiBot training step at batch 32
+(``benchmarks/README.md``). With the threshold pinned at its maximum and trimming effectively off,
+the same step takes a few faults; peak memory is unchanged, but the process does not shrink
+between steps.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import sys
+
+# mallopt parameters (glibc's malloc.h) and glibc's ceiling for the mmap threshold on 64-bit.
+_M_TRIM_THRESHOLD = -1
+_M_MMAP_THRESHOLD = -3
+_MAX_MMAP_THRESHOLD = 32 * 2**20
+
+
+def retain_freed_memory() -> bool:
+    """Keep freed heap memory in the process (glibc on Linux); returns whether it was applied.
+
+    A no-op elsewhere (macOS, musl), and when ``EQUIBOT_MALLOC=default`` is set.
+    """
+    import os
+
+    if not sys.platform.startswith("linux") or os.environ.get("EQUIBOT_MALLOC") == "default":
+        return False
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    return bool(mallopt(_M_MMAP_THRESHOLD, _MAX_MMAP_THRESHOLD)) and bool(mallopt(_M_TRIM_THRESHOLD, 2**31 - 1))
