@@ -44,8 +44,10 @@ class _Im2Col(torch.autograd.Function):
             n = hi - lo
             if n:
                 cols[:, j, :, :, lo:hi] = xt[..., src : src + stride * (n - 1) + 1 : stride]
-            cols[:, j, :, :, :lo] = 0
-            cols[:, j, :, :, hi:] = 0
+            if lo:
+                cols[:, j, :, :, :lo] = 0
+            if hi < out_len:
+                cols[:, j, :, :, hi:] = 0
         ctx.meta = (x.shape, ranges, stride)
         return cols.view(c * k, b * d * out_len)
 
@@ -68,7 +70,9 @@ def im2col(x: torch.Tensor, k: int, stride: int = 1, pad: int = 0) -> torch.Tens
     """x [B, C, D, L] -> columns [C*k, B*D*L'] with row (c, j) holding x[:, c, :, t*stride + j - pad]
     (zero outside 0..L-1), so that ``conv.weight.reshape(O, C*k) @ columns`` is the convolution
     over L, applied alike to each of the D rows (D = 3 for vector features, 1 for plain ones)."""
-    if torch.compiler.is_compiling():  # the compiler fuses the plain unfold and derives its backward
+    if torch.compiler.is_compiling() or not (x.requires_grad and torch.is_grad_enabled()):
+        # Compiled, the plain unfold is fused and its backward derived; without a gradient for x
+        # (inference, or an input that is data) it is fewer operations than the tap loop.
         c = x.shape[1]
         windows = F.pad(x, (pad, pad)).unfold(-1, k, stride)  # [B, C, D, L', k]
         return windows.permute(1, 4, 0, 2, 3).reshape(c * k, -1)
