@@ -13,7 +13,7 @@ Times are medians over ``--repeats`` runs after ``--warmup`` untimed runs. Examp
 benchmarks/README.md)::
 
     python benchmarks/bench_policies.py --threads 1 --repeats 5 --warmup 2 --dtypes fp32 bf16 fp32+compile \
-        --out benchmarks/results-cpu-1thread.md
+        --out benchmarks/results-cpu-1thread.md --resume
 """
 
 from __future__ import annotations
