@@ -264,8 +264,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--num-demos", type=int, default=None, help="train on the first K demonstrations only")
     t.add_argument("--resume", action="store_true", help="continue from the run directory's latest training state")
     t.add_argument("--compile", action="store_true",
-                   help="torch.compile the networks: faster steps and less memory on long runs, after minutes of "
-                        "compilation (needs a C++ compiler on CPU)")
+                   help="torch.compile the networks: faster steps on long runs (about 10-25 %% on CPU), after "
+                        "minutes of compilation (needs a C++ compiler on CPU)")
     t.set_defaults(func=cmd_train)
 
     e = sub.add_parser("eval", help="evaluate runs on OOD setups (fixed seeds, parallel episodes)")

@@ -223,7 +223,8 @@ class VecLinNormAct(nn.Module):
     ``forward(v, s=None) -> (v_out, s_out or None)``. When the linear layer has no scalar gating
     and widens the channels (v_in < v_out), the activation's direction ``W_dir (W v)`` is computed
     as ``(W_dir W) v``, which is the same number at a fraction of the cost (this matters for the
-    encoder's first layer, applied to every edge of the kNN graph).
+    encoder's first layer, applied to every edge of the kNN graph). A pure vector layer that does
+    not widen, on features with a trailing axis ([B, C, 3, N]), runs as :func:`point_lin_act`.
     """
 
     def __init__(self, v_in: int, v_out: int, act: Callable[[torch.Tensor], torch.Tensor], s_in: int = 0, s_out: int = 0):
@@ -461,6 +462,8 @@ class _PointLinAct(torch.autograd.Function):
 
     @staticmethod
     def _backward(ctx, grad, grad_pooled):
+        if grad is None and grad_pooled is None:  # neither output was used
+            return None, None, None, None, None, None
         y, w, w_dir, bias = ctx.saved_tensors
         act, chunk = ctx.act, ctx.chunk
         b, c, _, m = y.shape
@@ -468,8 +471,6 @@ class _PointLinAct(torch.autograd.Function):
         d_w, d_dir = torch.zeros_like(w), torch.zeros_like(w_dir)
         d_bias = None if bias is None else torch.empty_like(bias)
         d_y = torch.empty_like(y) if ctx.needs_input_grad[0] else None
-        if grad is None and grad_pooled is None:
-            return None, None, None, None, None, None
         for s in range(0, b, chunk):
             yc = y[s : s + chunk]
             r = yc.shape[0]
