@@ -13,6 +13,7 @@ between steps.
 from __future__ import annotations
 
 import ctypes
+import os
 import sys
 
 # mallopt parameters (glibc's malloc.h) and glibc's ceiling for the mmap threshold on 64-bit.
@@ -26,8 +27,6 @@ def retain_freed_memory() -> bool:
 
     A no-op elsewhere (macOS, musl), and when ``EQUIBOT_MALLOC=default`` is set.
     """
-    import os
-
     if not sys.platform.startswith("linux") or os.environ.get("EQUIBOT_MALLOC") == "default":
         return False
     try:

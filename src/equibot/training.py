@@ -62,8 +62,8 @@ class TrainConfig:
         keep_checkpoints: how many EMA checkpoints to keep (the evaluation protocol uses the last 5).
         mixed_precision: "no" or "bf16" (autocast).
         compile: compile the policy's networks with torch.compile before training (see
-            ``DiffusionPolicyBase.compile_networks``: faster steps and less memory for long runs,
-            minutes of compilation first; needs a C++ compiler on CPU).
+            ``DiffusionPolicyBase.compile_networks``: faster steps for long runs, minutes of
+            compilation first; needs a C++ compiler on CPU).
         wandb_project: log to this wandb project as well (None: off).
     """
 
