@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import signal
 import subprocess
 import sys
 from datetime import datetime, timezone
@@ -14,24 +15,59 @@ from pathlib import Path
 EQUIBOT = [sys.executable, "-m", "equibot.cli"]
 
 
+_children: set[subprocess.Popen] = set()
+
+
+def forward_stop_signals() -> None:
+    """Pass SIGTERM on to the running CLI steps (call from the main thread): a training run then
+    saves its state before it exits, and re-running the experiment's command resumes it."""
+
+    def forward(signum, frame):
+        if not _children:
+            raise SystemExit(128 + signum)
+        for child in list(_children):
+            child.send_signal(signum)  # each exits non-zero, so the waiting sh() calls stop the script
+
+    signal.signal(signal.SIGTERM, forward)
+
+
 def sh(cmd: list[str], log: Path) -> None:
     """Run ``cmd`` on one thread (several run side by side), appending its output to ``log``."""
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
     with open(log, "a") as f:
         f.write(f"$ {' '.join(cmd)}\n")
         f.flush()
-        proc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=env)
-    if proc.returncode:
-        raise SystemExit(f"command failed ({proc.returncode}): {' '.join(cmd)}; see {log}")
+        proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env)
+        _children.add(proc)
+        try:
+            returncode = proc.wait()
+        finally:
+            _children.discard(proc)
+    if returncode:
+        raise SystemExit(f"command failed ({returncode}): {' '.join(cmd)}; see {log} (re-run the same command to resume)")
 
 
-def train_overrides(args) -> list[str]:
-    """``equibot train`` options for the ``--batch-size`` / ``--lr`` given to an experiment script (none: the task's)."""
+def add_training_options(ap) -> None:
+    """The ``equibot train`` options that the experiment scripts pass through to every run."""
+    ap.add_argument("--batch-size", type=int, default=None, help="default: the task's")
+    ap.add_argument("--lr", type=float, default=None, help="peak learning rate (default: the task's)")
+    ap.add_argument("--compile", nargs="+", default=[], metavar="METHOD",
+                    help="train these methods with --compile (e.g. equibot: faster steps on long runs)")
+    ap.add_argument("--state-every", type=int, default=None, metavar="N",
+                    help="save each run's training state every N steps, so a killed run loses at most N steps")
+
+
+def train_overrides(args, method: str) -> list[str]:
+    """``equibot train`` options for ``method`` from the options of :func:`add_training_options` (none: the task's)."""
     out = []
     if getattr(args, "batch_size", None):
         out += ["--batch-size", str(args.batch_size)]
     if getattr(args, "lr", None):
         out += ["--lr", str(args.lr)]
+    if method in (getattr(args, "compile", None) or []):
+        out += ["--compile"]
+    if getattr(args, "state_every", None):
+        out += ["--state-every", str(args.state_every)]
     return out
 
 

@@ -32,7 +32,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from _runner import EQUIBOT, load_run_info, save_run_info, sh, train_overrides
+from _runner import EQUIBOT, add_training_options, forward_stop_signals, load_run_info, save_run_info, sh, train_overrides
 
 
 def heldout_error(run: Path, data: Path, episodes, num_windows: int) -> dict:
@@ -130,8 +130,7 @@ def main() -> None:
     ap.add_argument("--methods", nargs="+", default=["equibot", "dp"])
     ap.add_argument("--demos", type=int, nargs="+", default=[25, 50, 100], help="training-set sizes")
     ap.add_argument("--steps", type=int, default=1500, help="training steps per run")
-    ap.add_argument("--batch-size", type=int, default=None, help="default: the task's")
-    ap.add_argument("--lr", type=float, default=None, help="peak learning rate (default: the task's)")
+    add_training_options(ap)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--episodes", type=int, default=10, help="evaluation episodes per run")
     ap.add_argument("--checkpoints", type=int, default=1, help="last checkpoints evaluated per run")
@@ -141,6 +140,7 @@ def main() -> None:
     ap.add_argument("--report-only", action="store_true",
                     help="only pool the finished runs into the report (each task keeps the steps it was trained with)")
     args = ap.parse_args()
+    forward_stop_signals()
     os.environ.setdefault("MUJOCO_GL", "egl")
 
     out, work = Path(args.out), Path(args.work)
@@ -170,7 +170,7 @@ def main() -> None:
         task, m, n, s = key
         t = time.perf_counter()
         cmd = ["train", "--task", task, "--method", m, "--data", str(data[task]), "--run", str(runs[key]),
-               "--num-demos", str(n), "--seed", str(s), "--steps", str(args.steps), "--resume", *train_overrides(args)]
+               "--num-demos", str(n), "--seed", str(s), "--steps", str(args.steps), "--resume", *train_overrides(args, m)]
         sh(EQUIBOT + cmd, log)
         return key, time.perf_counter() - t
 

@@ -8,6 +8,11 @@ Steps, each resumable (re-running the same command skips what is done and contin
 4. the report: ``results.json``, ``results.md`` and ``results.png`` in the output directory, plus
    ``run_info.json`` with the command, machine, durations and date.
 
+Stopping it (Ctrl-C, or SIGTERM, which it passes on to the step in progress) saves the running
+training's state; the same command then continues. For long runs, ``--compile equibot`` compiles
+EquiBot's networks (faster steps after minutes of compilation) and ``--state-every N`` bounds what a
+hard kill loses.
+
 Example (the committed Push T result)::
 
     python experiments/run_ood.py --task pusht --out experiments/pusht --work runs/exp_pusht \
@@ -21,7 +26,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from _runner import EQUIBOT, load_run_info, save_run_info, sh, train_overrides
+from _runner import EQUIBOT, add_training_options, forward_stop_signals, load_run_info, save_run_info, sh, train_overrides
 
 
 def main() -> None:
@@ -33,13 +38,13 @@ def main() -> None:
     ap.add_argument("--setups", nargs="+", default=["original", "R", "S", "P", "RSP"])
     ap.add_argument("--demos", type=int, default=200)
     ap.add_argument("--steps", type=int, default=3000)
-    ap.add_argument("--batch-size", type=int, default=None, help="default: the task's")
-    ap.add_argument("--lr", type=float, default=None, help="peak learning rate (default: the task's)")
+    add_training_options(ap)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--checkpoints", type=int, default=1)
     ap.add_argument("--jobs", type=int, default=2, help="training/evaluation processes at a time")
     args = ap.parse_args()
+    forward_stop_signals()
 
     out, work = Path(args.out), Path(args.work)
     out.mkdir(parents=True, exist_ok=True)
@@ -62,7 +67,7 @@ def main() -> None:
         run = runs[key]
         t = time.perf_counter()
         sh(exe + ["train", "--task", args.task, "--method", m, "--data", str(data), "--run", str(run), "--seed", str(s),
-                  "--steps", str(args.steps), "--resume", *train_overrides(args)], log)
+                  "--steps", str(args.steps), "--resume", *train_overrides(args, m)], log)
         return key, time.perf_counter() - t
 
     def evaluate(key):

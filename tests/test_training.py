@@ -2,6 +2,7 @@
 
 import json
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -46,6 +47,57 @@ def test_interrupted_run_resumes_exactly(store, tmp_path):
     assert resumed.step == 4
     rest = resumed.train()["losses"]
     assert first + rest == full  # bit-identical losses
+
+
+class _SignalOnFetch:
+    """A dataset that sends ``signum`` to this process when sample number ``at`` is fetched."""
+
+    def __init__(self, dataset, signum, at):
+        self._dataset, self._signum, self._at, self._fetched = dataset, signum, at, 0
+
+    def __getattr__(self, name):
+        return getattr(self._dataset, name)
+
+    def __len__(self):
+        return len(self._dataset)
+
+    def __getitem__(self, index):
+        self._fetched += 1
+        if self._fetched == self._at:
+            os.kill(os.getpid(), self._signum)
+        return self._dataset[index]
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_stop_signal_finishes_the_step_saves_and_resumes_exactly(store, tmp_path, signum):
+    full = _trainer(store, tmp_path / "a").train()["losses"]
+    before = signal.getsignal(signum)
+    trainer = _trainer(store, tmp_path / "b")
+    trainer.dataset = _SignalOnFetch(trainer.dataset, signum, at=2 * 8 + 3)  # during step 3's batch (batch 8)
+    out = trainer.train()
+    assert out["stopped_by"] == signal.Signals(signum).name and out["step"] == 3
+    assert signal.getsignal(signum) is before  # the handler is put back
+    run = tmp_path / "b"
+    assert (run / "training_state" / "latest").read_text() == "step_0000003"
+    assert not (run / "checkpoints").exists()  # a stop writes resume state, not an evaluation checkpoint
+    resumed = _trainer(store, run, resume=True)
+    assert resumed.step == 3
+    assert out["losses"] + resumed.train()["losses"] == full
+
+
+def test_training_state_every_n_steps_without_checkpoints(store, tmp_path, monkeypatch):
+    ds = WindowDataset(store, CFG.obs_horizon, CFG.pred_horizon, num_points=32)
+    tc = TrainConfig(steps=6, batch_size=4, warmup_steps=1, save_every=3, state_every=2)
+    trainer = Trainer(EquiBotPolicy(CFG), ds, tc, tmp_path, progress=False)
+    saved_states = []
+    real = trainer.save_training_state
+    monkeypatch.setattr(trainer, "save_training_state", lambda step, **kw: (saved_states.append(step), real(step, **kw)))
+    trainer.train()
+    assert saved_states == [2, 3, 4, 6]  # every 2 steps, and with each checkpoint (3, 6)
+    assert sorted(p.name for p in (tmp_path / "checkpoints").iterdir() if p.is_dir()) == ["step_0000003", "step_0000006"]
+    assert [p.name for p in (tmp_path / "training_state").iterdir() if p.is_dir()] == ["step_0000006"]
+    with pytest.raises(ValueError, match="state_every must be a positive"):
+        TrainConfig(state_every=0)
 
 
 def test_run_directory_artefacts(store, tmp_path):

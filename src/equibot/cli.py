@@ -106,7 +106,7 @@ def cmd_demos(a: argparse.Namespace) -> None:
 def train_run(task_name: str, method_name: str, data: Path, run_dir: Path, seed: int = 0, steps: int | None = None,
               num_demos: int | None = None, batch_size: int | None = None, resume: bool = False, lr: float | None = None,
               policy_overrides: dict | None = None, progress: bool = True, stop_after: int | None = None,
-              compile: bool = False) -> dict:
+              compile: bool = False, state_every: int | None = None) -> dict:
     """Train one task x method run into ``run_dir`` (see :mod:`equibot.training` for its layout)."""
     from .data.augment import AugmentationConfig, AugmentedWindows
     from .data.windows import WindowDataset
@@ -130,6 +130,7 @@ def train_run(task_name: str, method_name: str, data: Path, run_dir: Path, seed:
     train_kw["seed"] = seed
     train_kw["compile"] = compile
     train_kw["save_every"] = max(1, train_kw.get("steps", 1000) // 5)
+    train_kw["state_every"] = state_every
     tc = TrainConfig(**train_kw)
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -145,7 +146,11 @@ def train_run(task_name: str, method_name: str, data: Path, run_dir: Path, seed:
 
 def cmd_train(a: argparse.Namespace) -> None:
     out = train_run(a.task, a.method, Path(a.data), Path(a.run), a.seed, a.steps, a.num_demos, a.batch_size, a.resume, a.lr,
-                    compile=a.compile)
+                    compile=a.compile, state_every=a.state_every)
+    if out["stopped_by"]:
+        print(f"{a.run}: stopped by {out['stopped_by']} at step {out['step']}; its training state is saved, "
+              "continue with the same command and --resume", file=sys.stderr)
+        sys.exit(130 if out["stopped_by"] == "SIGINT" else 143)
     print(f"{a.run}: trained to step {out['step']} (last loss {out['last'].get('loss', float('nan')):.4f}, {out['seconds']:.0f} s)")
 
 
@@ -263,6 +268,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--lr", type=float, default=None, help="peak learning rate (default: the task preset's)")
     t.add_argument("--num-demos", type=int, default=None, help="train on the first K demonstrations only")
     t.add_argument("--resume", action="store_true", help="continue from the run directory's latest training state")
+    t.add_argument("--state-every", type=int, default=None, metavar="N",
+                   help="also save the training state (for --resume) every N steps; default: with each of the "
+                        "5 checkpoints. Ctrl-C or SIGTERM always saves it before stopping")
     t.add_argument("--compile", action="store_true",
                    help="torch.compile the networks: faster steps on long runs (about 10-25 %% on CPU), after "
                         "minutes of compilation (needs a C++ compiler on CPU)")

@@ -24,7 +24,11 @@ Run directory layout::
 
 Every directory is written under a temporary name and renamed into place, and the ``latest``
 pointers are replaced atomically, so a crash never leaves a corrupt latest checkpoint; a killed run
-continues with ``resume=True`` and reproduces the uninterrupted run's losses exactly.
+continues with ``resume=True`` and reproduces the uninterrupted run's losses exactly. A single-process
+run asked to stop (SIGINT, i.e. Ctrl-C, or SIGTERM, what schedulers and session ends send) finishes
+the step in progress, saves its training state and returns, so it loses nothing; a second Ctrl-C
+interrupts at once. A run killed outright (SIGKILL, power loss) loses the steps since the last saved
+training state: ``TrainConfig.state_every`` sets how often that is.
 """
 
 from __future__ import annotations
@@ -35,6 +39,8 @@ import math
 import os
 import random
 import shutil
+import signal
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -59,6 +65,9 @@ class TrainConfig:
         ema_power / ema_max_decay: EMA schedule (see the module docstring).
         seed: seeds python, numpy, torch, batch sampling, noise and point subsampling.
         log_every / save_every: steps between metric lines / checkpoints (the last step always saves).
+        state_every: steps between saved training states, for resuming (None: with every
+            checkpoint). Smaller than ``save_every`` on long runs that may be killed: a training
+            state is cheap to write and does not count as a checkpoint for evaluation.
         keep_checkpoints: how many EMA checkpoints to keep (the evaluation protocol uses the last 5).
         mixed_precision: "no" or "bf16" (autocast).
         compile: compile the policy's networks with torch.compile before training (see
@@ -78,6 +87,7 @@ class TrainConfig:
     seed: int = 0
     log_every: int = 10
     save_every: int = 500
+    state_every: int | None = None
     keep_checkpoints: int = 5
     mixed_precision: str = "no"
     compile: bool = False
@@ -86,6 +96,10 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.steps < 1 or self.batch_size < 1:
             raise ValueError("steps and batch_size must be positive")
+        for name in ("log_every", "save_every", "state_every"):
+            value = getattr(self, name)
+            if value is not None and value < 1:
+                raise ValueError(f"{name} must be a positive number of steps, got {value}")
         if self.mixed_precision not in ("no", "bf16"):
             raise ValueError(f"mixed_precision must be 'no' or 'bf16', got {self.mixed_precision!r}")
 
@@ -160,6 +174,31 @@ def _atomic_dir(final: Path, write) -> None:
     if final.exists():
         shutil.rmtree(final)
     os.rename(tmp, final)
+
+
+class _StopRequests:
+    """While active (main thread only): SIGINT / SIGTERM set ``signal`` instead of killing the process,
+    so the training loop can finish its step and save; a second SIGINT raises KeyboardInterrupt."""
+
+    def __init__(self, enabled: bool):
+        self.enabled = enabled and threading.current_thread() is threading.main_thread()
+        self.signal: int | None = None
+        self._previous: dict[int, Any] = {}
+
+    def _handle(self, signum: int, frame) -> None:
+        if self.signal is not None and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        self.signal = signum
+
+    def __enter__(self) -> "_StopRequests":
+        if self.enabled:
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
 
 
 class Trainer:
@@ -246,7 +285,11 @@ class Trainer:
     # ------------------------------------------------------------------ loop
     def train(self, stop_after: int | None = None) -> dict[str, Any]:
         """Run until ``config.steps`` (or for at most ``stop_after`` more steps, saving at the stop,
-        so that a time-limited session can continue later with ``resume=True``)."""
+        so that a time-limited session can continue later with ``resume=True``).
+
+        Returns ``{"step", "losses" (this call's), "last" (the last metrics line), "stopped_by"}``;
+        ``stopped_by`` is the signal's name ("SIGINT", "SIGTERM") when a stop was requested, after
+        which the training state of the last finished step is saved; otherwise None."""
         cfg = self.config
         stop_at = cfg.steps if stop_after is None else min(cfg.steps, self.step + stop_after)
         self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -261,50 +304,64 @@ class Trainer:
         losses: list[float] = []
         last = {"loss": math.nan}
         t_last, steps_since = time.perf_counter(), 0
+        stopped_by = None
         self.model.train()
-        while self.step < stop_at:
-            step = self.step + 1
-            batch, noise, timesteps = self._global_batch(step)
-            with self.accelerator.autocast():
-                loss = self.model(batch, noise=noise, timesteps=timesteps)
-            if not torch.isfinite(loss):
-                raise FloatingPointError(
-                    f"loss became {loss.item()} at step {step}; lower the learning rate, check the data for outliers, "
-                    "or resume from the last checkpoint"
-                )
-            self.accelerator.backward(loss)
-            grad_norm = None
-            if cfg.grad_clip_norm is not None:
-                grad_norm = float(torch.nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.grad_clip_norm))
-            self.optimizer.step()
-            self.lr_scheduler.step()
-            self.ema.update(self.policy)
-            # Free the gradients now rather than after the next forward pass: they would otherwise
-            # sit beside its activations (about 0.1 GiB less peak memory at the reference size).
-            self.optimizer.zero_grad(set_to_none=True)
-            self.step = step
-            loss_value = float(self.accelerator.reduce(loss.detach(), reduction="mean"))
-            losses.append(loss_value)
-            steps_since += 1
-            if step % cfg.log_every == 0 or step == cfg.steps:
-                now = time.perf_counter()
-                sps = steps_since / max(now - t_last, 1e-9)
-                t_last, steps_since = now, 0
-                last = {"step": step, "loss": loss_value, "lr": self.lr_scheduler.get_last_lr()[0],
-                        "grad_norm": grad_norm, "ema_decay": self.ema.decay(), "steps_per_s": sps, "time": time.time()}
-                if self.is_main:
-                    with open(metrics_path, "a") as f:
-                        f.write(json.dumps(last) + "\n")
-                    if self._wandb is not None:
-                        self._wandb.log(last, step=step)
-            bar.set_postfix(loss=f"{loss_value:.4f}", refresh=False)
-            bar.update(1)
-            if step % cfg.save_every == 0 or step == stop_at:
-                self.save(step)
+        # Only a single-process run turns SIGINT / SIGTERM into a clean stop: several processes
+        # would first have to agree on the step to stop at.
+        with _StopRequests(enabled=self.world == 1) as stop:
+            while self.step < stop_at:
+                step = self.step + 1
+                batch, noise, timesteps = self._global_batch(step)
+                with self.accelerator.autocast():
+                    loss = self.model(batch, noise=noise, timesteps=timesteps)
+                if not torch.isfinite(loss):
+                    raise FloatingPointError(
+                        f"loss became {loss.item()} at step {step}; lower the learning rate, check the data for outliers, "
+                        "or resume from the last checkpoint"
+                    )
+                self.accelerator.backward(loss)
+                grad_norm = None
+                if cfg.grad_clip_norm is not None:
+                    grad_norm = float(torch.nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.grad_clip_norm))
+                self.optimizer.step()
+                self.lr_scheduler.step()
+                self.ema.update(self.policy)
+                # Free the gradients now rather than after the next forward pass: they would otherwise
+                # sit beside its activations (about 0.1 GiB less peak memory at the reference size).
+                self.optimizer.zero_grad(set_to_none=True)
+                self.step = step
+                loss_value = float(self.accelerator.reduce(loss.detach(), reduction="mean"))
+                losses.append(loss_value)
+                steps_since += 1
+                if step % cfg.log_every == 0 or step == cfg.steps:
+                    now = time.perf_counter()
+                    sps = steps_since / max(now - t_last, 1e-9)
+                    t_last, steps_since = now, 0
+                    last = {"step": step, "loss": loss_value, "lr": self.lr_scheduler.get_last_lr()[0],
+                            "grad_norm": grad_norm, "ema_decay": self.ema.decay(), "steps_per_s": sps, "time": time.time()}
+                    if self.is_main:
+                        with open(metrics_path, "a") as f:
+                            f.write(json.dumps(last) + "\n")
+                        if self._wandb is not None:
+                            self._wandb.log(last, step=step)
+                bar.set_postfix(loss=f"{loss_value:.4f}", refresh=False)
+                bar.update(1)
+                state_saved = True
+                if step % cfg.save_every == 0 or step == stop_at:
+                    self.save(step)
+                elif step % (cfg.state_every or cfg.save_every) == 0:
+                    self.save_training_state(step)
+                else:
+                    state_saved = False
+                if stop.signal is not None and step < stop_at:
+                    stopped_by = signal.Signals(stop.signal).name
+                    if not state_saved:
+                        self.save_training_state(step)
+                    break
         bar.close()
         if self._wandb is not None:
             self._wandb.finish()
-        return {"step": self.step, "losses": losses, "last": last}
+        return {"step": self.step, "losses": losses, "last": last, "stopped_by": stopped_by}
 
     # ------------------------------------------------------------------ checkpoints
     def ema_policy(self) -> DiffusionPolicyBase:
@@ -325,13 +382,22 @@ class Trainer:
         ema_policy = self.ema_policy()
         _atomic_dir(ckpt_root / name, ema_policy.save_pretrained)
         _update_pointer(ckpt_root, name)
+        # Retention: keep the newest EMA checkpoints.
+        for old in sorted(p for p in ckpt_root.glob("step_*") if p.is_dir())[: -self.config.keep_checkpoints]:
+            shutil.rmtree(old, ignore_errors=True)
+        self.save_training_state(step, synced=True)
+
+    def save_training_state(self, step: int, synced: bool = False) -> None:
+        """Write what ``resume=True`` needs (not an evaluation checkpoint); keeps only the newest."""
+        if not synced:
+            self.accelerator.wait_for_everyone()
+        if not self.is_main:
+            return
+        name = f"step_{step:07d}"
         state_root = self.run_dir / "training_state"
         state_root.mkdir(parents=True, exist_ok=True)
         _atomic_dir(state_root / name, self._write_training_state)
         _update_pointer(state_root, name)
-        # Retention: keep the newest EMA checkpoints and one training state.
-        for old in sorted(p for p in ckpt_root.glob("step_*") if p.is_dir())[: -self.config.keep_checkpoints]:
-            shutil.rmtree(old, ignore_errors=True)
         for old in sorted(p for p in state_root.glob("step_*") if p.is_dir() and p.name != name):
             shutil.rmtree(old, ignore_errors=True)
 
