@@ -1,0 +1,122 @@
+"""Score every checkpoint of training runs: a learning curve (how many steps a task needs here).
+
+For each run, each of its EMA checkpoints (``run/checkpoints/step_*``) and each setup, the
+checkpoint plays ``--episodes`` episodes on the fixed evaluation seeds (100000, 100001, ...; the
+same scenes as ``equibot eval``) and the episodes are recorded in ``--out`` (JSON). The file is
+rewritten atomically after every (run, checkpoint, setup), and cells already in it are skipped, so an
+interrupted or extended run (more checkpoints since) continues where it stopped. ``--figure``
+draws mean score ± standard error against the training step, one line per run and setup.
+
+Example (the Push T pilot in experiments/pusht/README.md)::
+
+    python experiments/learning_curve.py --runs runs/pilot2/dp40k_lr1e-3 runs/pilot2/eq30k_lr1e-3 \\
+        --setups original RSP --episodes 20 --out experiments/pusht/pilot_curve.json \\
+        --figure experiments/pusht/pilot_curve.png
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+from datetime import datetime, timezone
+from pathlib import Path
+
+FORMAT = "equibot-learning-curve"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--runs", nargs="+", required=True, help="training run directories (made by `equibot train`)")
+    ap.add_argument("--setups", nargs="+", default=["original"])
+    ap.add_argument("--episodes", type=int, default=20, help="episodes per checkpoint and setup")
+    ap.add_argument("--workers", type=int, default=1, help="environment worker processes")
+    ap.add_argument("--out", required=True, help="JSON file of per-episode results (read first, to resume)")
+    ap.add_argument("--figure", help="also draw the curve into this PNG")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads for the policy")
+    args = ap.parse_args()
+
+    import torch
+
+    from equibot.evaluation.protocol import list_checkpoints
+    from equibot.evaluation.rollout import evaluate
+    from equibot.evaluation.stats import summarize
+    from equibot.io import atomic_write_text
+    from equibot.policies import load_policy
+    from equibot.tasks import get_task
+
+    torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    record = json.loads(out.read_text()) if out.exists() else {"format": FORMAT, "cells": []}
+    if record.get("format") != FORMAT:
+        raise SystemExit(f"{out} is not a learning-curve file ({FORMAT}); choose another --out")
+    done = {(c["run"], c["checkpoint"], c["setup"]) for c in record["cells"] if c["episodes_n"] == args.episodes}
+    record["cells"] = [c for c in record["cells"] if c["episodes_n"] == args.episodes]
+    seeds = list(range(100_000, 100_000 + args.episodes))
+
+    for run in map(Path, args.runs):
+        meta_path = run / "run.json"
+        if not meta_path.is_file():
+            raise SystemExit(f"{run} is not a training run (no run.json); train one with `equibot train`")
+        meta = json.loads(meta_path.read_text())
+        task = get_task(meta["task"])
+        try:
+            task.check_setups(args.setups)
+        except ValueError as e:
+            raise SystemExit(str(e)) from None
+        for ckpt in list_checkpoints(run):
+            todo = [s for s in args.setups if (str(run), ckpt.name, s) not in done]
+            if not todo:
+                continue
+            policy = load_policy(ckpt)
+            for setup in todo:
+                eps = evaluate(policy, task, setup, seeds, num_workers=args.workers, desc=f"{run.name} {ckpt.name} {setup}")
+                s = summarize(eps)
+                record["cells"].append({
+                    "run": str(run), "task": meta["task"], "method": meta["method"], "seed": meta["seed"],
+                    "checkpoint": ckpt.name, "step": int(ckpt.name.split("_")[-1]), "setup": setup,
+                    "episodes_n": args.episodes, "mean": s["mean"], "std": s["std"],
+                    "success_rate": s["success_rate"], "episodes": eps,
+                })
+                record["date"] = datetime.now(timezone.utc).strftime("%Y-%m-%d")
+                record["command"] = "python " + " ".join(sys.argv)
+                atomic_write_text(out, json.dumps(record, indent=1) + "\n")
+                print(f"{run.name} {ckpt.name} {setup}: {s['mean']:.3f} ± {s['std']:.3f}, success {s['success_rate']:.2f}")
+
+    if args.figure:
+        draw(record, Path(args.figure))
+
+
+def draw(record: dict, path: Path) -> None:
+    """Mean score ± standard error against the training step, one line per (run, setup)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    lines: dict[tuple[str, str], list[dict]] = {}
+    for c in record["cells"]:
+        lines.setdefault((c["run"], c["setup"]), []).append(c)
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    for (run, setup), cells in sorted(lines.items()):
+        cells.sort(key=lambda c: c["step"])
+        steps = [c["step"] for c in cells]
+        means = [c["mean"] for c in cells]
+        sems = [c["std"] / math.sqrt(c["episodes_n"]) for c in cells]
+        ax.errorbar(steps, means, yerr=sems, marker="o", capsize=3, label=f"{Path(run).name} · {setup}")
+    ax.set_xlabel("training step")
+    ax.set_ylabel("mean score (± s.e.)")
+    ax.set_ylim(0, 1)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    tmp = path.with_name(path.name + ".tmp.png")
+    fig.savefig(tmp, dpi=120)
+    os.replace(tmp, path)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()
