@@ -16,13 +16,16 @@ EQUIBOT = [sys.executable, "-m", "equibot.cli"]
 
 
 _children: set[subprocess.Popen] = set()
+_stop_signal: list[int] = []  # set once a stop was requested: no further step starts
 
 
 def forward_stop_signals() -> None:
     """Pass SIGTERM on to the running CLI steps (call from the main thread): a training run then
-    saves its state before it exits, and re-running the experiment's command resumes it."""
+    saves its state before it exits, no further step starts, and re-running the experiment's
+    command resumes where it stopped."""
 
     def forward(signum, frame):
+        _stop_signal.append(signum)
         if not _children:
             raise SystemExit(128 + signum)
         for child in list(_children):
@@ -33,12 +36,16 @@ def forward_stop_signals() -> None:
 
 def sh(cmd: list[str], log: Path) -> None:
     """Run ``cmd`` on one thread (several run side by side), appending its output to ``log``."""
+    if _stop_signal:
+        raise SystemExit(f"stopped before: {' '.join(cmd)} (re-run the same command to resume)")
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
     with open(log, "a") as f:
         f.write(f"$ {' '.join(cmd)}\n")
         f.flush()
         proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env)
         _children.add(proc)
+        if _stop_signal:  # the stop came while this step was starting
+            proc.send_signal(_stop_signal[0])
         try:
             returncode = proc.wait()
         finally:
