@@ -311,26 +311,8 @@ class Trainer:
         with _StopRequests(enabled=self.world == 1) as stop:
             while self.step < stop_at:
                 step = self.step + 1
-                batch, noise, timesteps = self._global_batch(step)
-                with self.accelerator.autocast():
-                    loss = self.model(batch, noise=noise, timesteps=timesteps)
-                if not torch.isfinite(loss):
-                    raise FloatingPointError(
-                        f"loss became {loss.item()} at step {step}; lower the learning rate, check the data for outliers, "
-                        "or resume from the last checkpoint"
-                    )
-                self.accelerator.backward(loss)
-                grad_norm = None
-                if cfg.grad_clip_norm is not None:
-                    grad_norm = float(torch.nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.grad_clip_norm))
-                self.optimizer.step()
-                self.lr_scheduler.step()
-                self.ema.update(self.policy)
-                # Free the gradients now rather than after the next forward pass: they would otherwise
-                # sit beside its activations (about 0.1 GiB less peak memory at the reference size).
-                self.optimizer.zero_grad(set_to_none=True)
+                loss_value, grad_norm = self._optimize(step)
                 self.step = step
-                loss_value = float(self.accelerator.reduce(loss.detach(), reduction="mean"))
                 losses.append(loss_value)
                 steps_since += 1
                 if step % cfg.log_every == 0 or step == cfg.steps:
@@ -362,6 +344,29 @@ class Trainer:
         if self._wandb is not None:
             self._wandb.finish()
         return {"step": self.step, "losses": losses, "last": last, "stopped_by": stopped_by}
+
+    def _optimize(self, step: int) -> tuple[float, float | None]:
+        """One optimisation step on the global batch of ``step``: (mean loss, gradient norm or None)."""
+        cfg = self.config
+        batch, noise, timesteps = self._global_batch(step)
+        with self.accelerator.autocast():
+            loss = self.model(batch, noise=noise, timesteps=timesteps)
+        if not torch.isfinite(loss):
+            raise FloatingPointError(
+                f"loss became {loss.item()} at step {step}; lower the learning rate, check the data for outliers, "
+                "or resume from the last checkpoint"
+            )
+        self.accelerator.backward(loss)
+        grad_norm = None
+        if cfg.grad_clip_norm is not None:
+            grad_norm = float(torch.nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.grad_clip_norm))
+        self.optimizer.step()
+        self.lr_scheduler.step()
+        self.ema.update(self.policy)
+        # Free the gradients now rather than after the next forward pass: they would otherwise
+        # sit beside its activations (about 0.1 GiB less peak memory at the reference size).
+        self.optimizer.zero_grad(set_to_none=True)
+        return float(self.accelerator.reduce(loss.detach(), reduction="mean")), grad_norm
 
     # ------------------------------------------------------------------ checkpoints
     def ema_policy(self) -> DiffusionPolicyBase:
