@@ -116,6 +116,36 @@ def test_evaluate_tiny_equibot_reproducible(task, tiny_equibot):
     assert all(r["steps"] >= 1 for r in a)
 
 
+class PushingPolicy:
+    """Targets a point between the block and the goal plus 40 px of noise (so it pushes the block
+    about): equivariant to the scene's rotation when the noise rotates with it."""
+
+    def __init__(self):
+        from equibot.envs.pusht import PUSHT_ACTION_LAYOUT
+
+        self.config = SimpleNamespace(obs_horizon=2, pred_horizon=8, action_horizon=4, num_points=16,
+                                      action_layout=PUSHT_ACTION_LAYOUT)
+
+    def predict_action_chunk(self, obs, initial_noise=None):
+        pc = obs["pc"][:, -1].double()
+        block, goal = pc[:, :8].mean(1, keepdim=True), pc[:, 8:].mean(1, keepdim=True)  # [B, 1, 3]
+        return block + 0.3 * (goal - block) + 40.0 * initial_noise.double()
+
+
+def test_paired_noise_makes_rotated_episodes_equal_the_original_ones(task):
+    policy, seeds = PushingPolicy(), [0, 1, 2, 3]
+    original = evaluate(policy, task, "original", seeds, num_workers=1, progress=False)
+    rotated = evaluate(policy, task, "R", seeds, num_workers=1, progress=False)
+    for a, b in zip(original, rotated):
+        assert b["score"] == pytest.approx(a["score"], abs=1e-6) and b["steps"] == a["steps"]
+    # control: with independently drawn noise the rotated episodes are different episodes
+    independent = evaluate(policy, task, "R", seeds, num_workers=1, progress=False, paired_noise=False)
+    assert max(abs(a["score"] - b["score"]) for a, b in zip(original, independent)) > 1e-3
+    # translation needs no pairing: P matches the original either way
+    shifted = evaluate(policy, task, "P", seeds, num_workers=1, progress=False, paired_noise=False)
+    assert [r["score"] for r in shifted] == pytest.approx([r["score"] for r in original], abs=1e-6)
+
+
 @pytest.mark.parametrize("num_points", [8, 24])
 def test_point_subsampling(task, num_points):
     policy = DummyPolicy(num_points=num_points)  # shape assertion inside predict_action_chunk

@@ -169,7 +169,8 @@ def cmd_eval(a: argparse.Namespace) -> None:
         task = get_task(json.loads(meta_path.read_text())["task"])
         if a.max_steps:
             task = dataclasses.replace(task, max_episode_steps=a.max_steps)
-        res = evaluate_run(Path(run), task, a.setups, a.episodes, a.checkpoints, num_workers=a.workers, num_videos=a.videos)
+        res = evaluate_run(Path(run), task, a.setups, a.episodes, a.checkpoints, num_workers=a.workers, num_videos=a.videos,
+                           paired_noise=not a.independent_noise)
         for setup, eps in res.items():
             s = summarize(eps)
             print(f"{run} {setup}: score {s['mean']:.3f} ± {s['std']:.3f}, success {s['success_rate']:.2f} (n={s['n']})")
@@ -284,6 +285,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--workers", type=int, default=2)
     e.add_argument("--videos", type=int, default=2, help="GIF rollouts to save per setup")
     e.add_argument("--max-steps", type=int, default=None, help="cap episodes at this many steps (smoke tests)")
+    e.add_argument("--independent-noise", action="store_true",
+                   help="do not rotate the diffusion noise with a rotated scene (by default it is, which pairs each "
+                        "rotated episode with the same seed's original one and changes no method's score distribution)")
     e.set_defaults(func=cmd_eval)
 
     r = sub.add_parser("report", help="aggregate evaluated runs into results.json, a markdown table and a bar chart")

@@ -14,7 +14,8 @@ Protocol (``reference-implementation.md`` §7.3, with fixed seeds):
   :func:`aggregate` and :func:`equibot.evaluation.stats.summarize`.
 
 Files: ``run_dir/eval/<setup>.json`` (written atomically) holds ``{"format": "equibot-eval",
-"version": 1, "task", "setup", "seeds", "checkpoints", "sample_seed", "episodes": [{"seed",
+"version": 1, "task", "setup", "seeds", "checkpoints", "sample_seed", "noise" ("paired" or
+"independent", see :func:`~equibot.evaluation.rollout.evaluate`), "episodes": [{"seed",
 "score", "success", "steps", "checkpoint"}, ...]}``; GIFs of the first ``num_videos`` seeds of the
 newest evaluated checkpoint go to ``run_dir/eval/videos/<setup>_seed<seed>_score<score>.gif``.
 """
@@ -61,11 +62,13 @@ def evaluate_run(
     progress: bool = True,
     *,
     sample_seed: int = 0,
+    paired_noise: bool = True,
 ) -> dict:
     """Evaluate the last ``num_checkpoints`` checkpoints of a run on every setup.
 
     Every checkpoint plays the seeds ``range(seed_base, seed_base + episodes)`` in every setup
-    (:func:`~equibot.evaluation.rollout.evaluate` with ``sample_seed``). The per-episode results
+    (:func:`~equibot.evaluation.rollout.evaluate` with ``sample_seed`` and ``paired_noise``: by
+    default the noise of a rotated scene is rotated with it). The per-episode results
     of a setup (all checkpoints) are written to ``run_dir/eval/<setup>.json`` as soon as the setup
     is done, replacing an older file; videos of the first ``num_videos`` seeds of the newest
     checkpoint go to ``run_dir/eval/videos/`` (older GIFs of the same setup are removed first).
@@ -120,6 +123,7 @@ def evaluate_run(
                 video_dir=video_dir if newest and num_videos > 0 else None,
                 num_videos=num_videos if newest else 0,
                 sample_seed=sample_seed,
+                paired_noise=paired_noise,
                 progress=progress,
                 desc=f"{run_dir.name} {ckpt.name} {setup}",
             )
@@ -132,6 +136,7 @@ def evaluate_run(
             "seeds": seeds,
             "checkpoints": [c.name for c in ckpts],
             "sample_seed": int(sample_seed),
+            "noise": "paired" if paired_noise else "independent",
             "episodes": eps,
         }
         atomic_write_text(eval_file(run_dir, setup), json.dumps(record, indent=1) + "\n")

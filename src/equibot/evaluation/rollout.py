@@ -26,6 +26,14 @@ Protocol of :func:`evaluate` (one call = one policy × one OOD setup × a list o
   chunking or on ``num_workers`` (up to the float rounding of batched kernels). A policy whose
   ``predict_action_chunk`` takes only a ``generator`` gets one per chunk, seeded from
   ``sample_seed`` and the chunk's first seed (deterministic for a fixed seed list).
+* Paired noise (``paired_noise=True``, the default): in a setup whose scene is rotated (R, R+S+P),
+  each episode's diffusion noise is rotated with the scene, as the vectors it stands for (through
+  the policy's action layout: points, vectors and directions rotate, scalars do not). The noise is
+  an isotropic Gaussian, so this changes no method's score distribution; it pairs each rotated
+  episode with the same seed's episode in the original scene, so that for an exactly equivariant
+  policy under R (and uniform R+S+P) the two episodes are the same, and setup differences are not
+  buried under the noise of sampling (Push T's episode scores vary by ±0.2 with the noise alone).
+  Environments report their rotation as ``scene_transform.rotation`` (identity if they have none).
 * An episode ends at ``terminated or truncated`` (the environment truncates at its horizon), or at
   the latest after ``task.max_episode_steps`` steps. Its result is
   ``{"seed", "score": final info[task.score_key], "success", "steps"}``. ``success`` is the final
@@ -168,6 +176,7 @@ class _EnvGroup(gym.Env):
         self._ever_success = np.zeros(self.k, dtype=bool)
         self._steps = np.zeros(self.k, dtype=np.int64)
         self._video = np.array([""] * self.k, dtype=object)
+        self._rotation = np.tile(np.eye(3), (self.k, 1, 1))
         self._frames: list[list[np.ndarray]] = [[] for _ in range(n)]
 
     def _record(self, i: int, obs: dict[str, Any], info: dict[str, Any]) -> None:
@@ -189,6 +198,7 @@ class _EnvGroup(gym.Env):
             "success": success.copy(),
             "steps": self._steps.copy(),
             "video": self._video.copy(),
+            "scene_rotation": self._rotation.copy(),
         }
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -196,6 +206,9 @@ class _EnvGroup(gym.Env):
         self._reset_progress()
         for i, env in enumerate(self.envs):
             obs, info = env.reset(seed=self.seeds[i])
+            transform = getattr(env.unwrapped, "scene_transform", None)
+            if transform is not None:
+                self._rotation[i] = np.asarray(transform.rotation, dtype=np.float64)
             self._record(i, obs, info)
         return {key: v.copy() for key, v in self._obs.items()}, self._info()
 
@@ -269,6 +282,7 @@ def evaluate(
     desc: str = "",
     *,
     chunk_size: int = MAX_ENVS_PER_CHUNK,
+    paired_noise: bool = True,
 ) -> list[dict]:
     """Roll ``policy`` out for one episode per seed of ``task.make_env(scene=setup)`` (see the module
     docstring for the protocol).
@@ -286,6 +300,8 @@ def evaluate(
         num_workers: environment worker processes (``<= 1``: all environments in this process).
         video_dir / num_videos: GIFs of the first ``num_videos`` seeds are written to ``video_dir``.
         sample_seed: seeds the per-episode random streams (point subsampling, diffusion noise).
+        paired_noise: rotate each episode's diffusion noise with its scene (see the module
+            docstring); needs ``policy.config.action_layout``, otherwise the noise is left as drawn.
         progress / desc: a tqdm bar over finished episodes.
         chunk_size: at most this many episodes run at once.
 
@@ -317,13 +333,24 @@ def evaluate(
         for start in range(0, len(seeds), chunk_size):
             chunk = seeds[start : start + chunk_size]
             render = [start + i < num_videos for i in range(len(chunk))]
-            for res in _run_chunk(policy, task, setup, chunk, render, num_workers, video_dir, sample_seed, bar):
+            for res in _run_chunk(policy, task, setup, chunk, render, num_workers, video_dir, sample_seed, bar, paired_noise):
                 results[res["seed"]] = res
     finally:
         bar.close()
         if was_training and hasattr(policy, "train"):
             policy.train()
     return [results[s] for s in seeds]
+
+
+def _noise_rotations(rotations: np.ndarray, action_layout: Any) -> Callable[[int, torch.Tensor], torch.Tensor] | None:
+    """``f(i, noise [..., A]) -> noise rotated by episode i's scene rotation`` through the action
+    layout (None when no episode is rotated or the policy has no layout)."""
+    if action_layout is None or np.allclose(rotations, np.eye(3)):
+        return None
+    from ..geometry import SIM3
+
+    gs = [SIM3(rotation=r) for r in rotations]
+    return lambda i, x: gs[i].apply(action_layout, x)
 
 
 @torch.no_grad()
@@ -337,6 +364,7 @@ def _run_chunk(
     video_dir: Path | None,
     sample_seed: int,
     bar: Any,
+    paired_noise: bool = True,
 ) -> list[dict]:
     cfg = policy.config
     ho, hp, ha, num_points = int(cfg.obs_horizon), int(cfg.pred_horizon), int(cfg.action_horizon), int(cfg.num_points)
@@ -370,6 +398,7 @@ def _run_chunk(
         done = flat(info["done"]).copy()
         streams = [episode_streams(sample_seed, s) for s in seeds]
         pcs, states = flat(obs["pc"]), flat(obs["state"])
+        rotate_noise = _noise_rotations(flat(info["scene_rotation"])[:n], getattr(cfg, "action_layout", None)) if paired_noise else None
         hist = []
         for i in range(n):
             frame = (subsample_cloud(pcs[i], num_points, streams[i][0]), states[i].copy())
@@ -405,13 +434,18 @@ def _run_chunk(
             }
             kwargs: dict[str, Any] = {}
             if style == "noise":
-                noise = torch.stack([torch.randn((hp, act_dim), generator=streams[i][1], dtype=dtype) for i in active])
-                kwargs["initial_noise"] = noise.to(device)
+                noise = [torch.randn((hp, act_dim), generator=streams[i][1], dtype=dtype) for i in active]
+                z = None
                 if step_noise:
                     policy.noise_scheduler.set_timesteps(policy.config.num_inference_steps)
                     kk = len(policy.noise_scheduler.timesteps)
-                    z = torch.stack([torch.randn((kk, hp, act_dim), generator=streams[i][1], dtype=dtype) for i in active], 1)
-                    kwargs["step_noise"] = z.to(device)
+                    z = [torch.randn((kk, hp, act_dim), generator=streams[i][1], dtype=dtype) for i in active]
+                if rotate_noise is not None:
+                    noise = [rotate_noise(i, x) for i, x in zip(active, noise)]
+                    z = None if z is None else [rotate_noise(i, x) for i, x in zip(active, z)]
+                kwargs["initial_noise"] = torch.stack(noise).to(device)
+                if z is not None:
+                    kwargs["step_noise"] = torch.stack(z, 1).to(device)
             elif style == "generator":
                 kwargs["generator"] = chunk_gen
             pred = policy.predict_action_chunk(window, **kwargs)
