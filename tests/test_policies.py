@@ -185,15 +185,23 @@ def test_config_errors():
         EquiBotConfig.preset("tiny", hidden=3)
 
 
-def test_precomputed_film_gives_the_same_chunk(monkeypatch):
-    cfg = EquiBotConfig.preset("tiny")
-    policy = EquiBotPolicy(cfg).double().eval()
+@pytest.mark.parametrize("config_cls,policy_cls", [(EquiBotConfig, EquiBotPolicy), (DiffusionPolicyConfig, DiffusionPolicy)])
+@pytest.mark.parametrize("scheduler", ["ddim", "ddpm"])
+def test_precomputed_film_gives_the_same_chunk(monkeypatch, config_cls, policy_cls, scheduler):
+    cfg = config_cls.preset("tiny", noise_scheduler=scheduler, num_inference_steps=4)
+    policy = policy_cls(cfg).double().eval()
     batch = _batch(cfg)
     obs = {k: v.double() for k, v in _obs(batch).items()}
     noise = torch.randn(4, cfg.pred_horizon, cfg.action_layout.size, dtype=torch.float64)
+    block = policy.noise_pred_net._blocks()[0]
+    film_layer = getattr(block, "cond_encoder", None) or block.cond_encoder_l1
+    calls = []
+    film_layer.register_forward_hook(lambda *_: calls.append(1))
     fast = policy.predict_action_chunk(obs, initial_noise=noise, generator=torch.Generator().manual_seed(0))
-    monkeypatch.setattr(EquiBotPolicy, "MAX_PRECOMPUTED_FILM_ROWS", 0)
+    assert len(calls) == 1  # one batched FiLM pass per chunk
+    monkeypatch.setattr(policy_cls, "MAX_PRECOMPUTED_FILM_ROWS", 0)  # FiLM inside every step
     slow = policy.predict_action_chunk(obs, initial_noise=noise, generator=torch.Generator().manual_seed(0))
+    assert len(calls) == 1 + 4
     assert torch.allclose(fast, slow, rtol=1e-10, atol=1e-12)
 
 

@@ -127,9 +127,11 @@ class ConditionalResidualBlock1D(nn.Module):
             GemmConv1d(in_channels, out_channels, 1) if in_channels != out_channels else nn.Identity()
         )
 
-    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, cond: torch.Tensor | None, embed: torch.Tensor | None = None) -> torch.Tensor:
+        """``embed`` may hold a precomputed ``cond_encoder(cond)`` (then ``cond`` is unused)."""
         out = self.blocks[0](x)
-        embed = self.cond_encoder(cond)  # [B, out] or [B, 2*out]
+        if embed is None:
+            embed = self.cond_encoder(cond)  # [B, out] or [B, 2*out]
         if self.cond_predict_scale:
             embed = embed.view(embed.shape[0], 2, self.out_channels, 1)
             out = embed[:, 0] * out + embed[:, 1]
@@ -230,41 +232,65 @@ class ConditionalUnet1D(nn.Module):
             GemmConv1d(start_dim, input_dim, 1),
         )
 
+    def _blocks(self) -> list[ConditionalResidualBlock1D]:
+        """Every residual block, in the order the forward pass uses them."""
+        out = []
+        for resnet, resnet2, _ in self.down_modules:
+            out += [resnet, resnet2]
+        out += list(self.mid_modules)
+        for resnet, resnet2, _ in self.up_modules:
+            out += [resnet, resnet2]
+        return out
+
+    def _cond(self, timestep: torch.Tensor, global_cond: torch.Tensor) -> torch.Tensor:
+        """cat[timestep embedding, global_cond]: timestep [B], global_cond [B, G] -> [B, dsed + G]."""
+        return torch.cat([self.diffusion_step_encoder(timestep), global_cond], dim=-1)
+
+    def precompute_film(self, timesteps: torch.Tensor, global_cond: torch.Tensor) -> list[list[torch.Tensor]]:
+        """The FiLM embeddings of every block for each of K timesteps, in one batched pass:
+        ``film[k][block]`` [B, out] (or [B, 2*out] with ``cond_predict_scale``); see ``forward``."""
+        k, b = len(timesteps), global_cond.shape[0]
+        t = torch.as_tensor(timesteps, device=global_cond.device).to(global_cond.dtype).repeat_interleave(b)
+        cond = self._cond(t, global_cond.repeat(k, 1))  # [K*B, dsed + G]
+        per_block = [blk.cond_encoder(cond) for blk in self._blocks()]
+        return [[e[i * b:(i + 1) * b] for e in per_block] for i in range(k)]
+
     def forward(
         self,
         sample: torch.Tensor,
         timestep: TimestepLike,
         global_cond: torch.Tensor,
+        film: list[torch.Tensor] | None = None,
     ) -> torch.Tensor:
         """Predict the noise (or sample) for a noisy action sequence.
 
         sample: [B, T, input_dim]; timestep: int / float, 0-d tensor or [B]
-        tensor; global_cond: [B, global_cond_dim]. Returns [B, T, input_dim].
+        tensor; global_cond: [B, global_cond_dim]; film: optionally this
+        timestep's entry of :meth:`precompute_film`. Returns [B, T, input_dim].
         """
         B = sample.shape[0]
         x = sample.transpose(1, 2)  # [B, C, T]
+        cond = None
+        if film is None:
+            timestep = torch.as_tensor(timestep, device=sample.device).to(sample.dtype)
+            cond = self._cond(timestep.reshape(-1).expand(B), global_cond)  # [B, dsed + global_cond_dim]
+        embeds = iter(film) if film is not None else None
 
-        timestep = torch.as_tensor(timestep, device=sample.device).to(sample.dtype)
-        timestep = timestep.reshape(-1).expand(B)  # [B]
-
-        t_emb = self.diffusion_step_encoder(timestep)  # [B, dsed]
-        cond = torch.cat([t_emb, global_cond], dim=-1)  # [B, dsed + global_cond_dim]
+        def res(block: ConditionalResidualBlock1D, h: torch.Tensor) -> torch.Tensor:
+            return block(h, cond, None if embeds is None else next(embeds))
 
         skips = []
         for resnet, resnet2, downsample in self.down_modules:
-            x = resnet(x, cond)
-            x = resnet2(x, cond)
+            x = res(resnet2, res(resnet, x))
             skips.append(x)
             x = downsample(x)
 
         for mid in self.mid_modules:
-            x = mid(x, cond)
+            x = res(mid, x)
 
         for resnet, resnet2, upsample in self.up_modules:
             x = torch.cat([x, skips.pop()], dim=1)
-            x = resnet(x, cond)
-            x = resnet2(x, cond)
-            x = upsample(x)
+            x = upsample(res(resnet2, res(resnet, x)))
 
         x = self.final_conv(x)  # [B, input_dim, T]
         return x.transpose(1, 2)  # [B, T, input_dim]

@@ -64,9 +64,28 @@ class DiffusionPolicyBase(nn.Module):
     def _predict_noise(self, x_t: torch.Tensor, t: torch.Tensor, ctx: dict[str, torch.Tensor]) -> torch.Tensor:
         raise NotImplementedError
 
+    # Precompute FiLM for all denoising steps only up to this many (steps x batch) rows, so that a
+    # large batch with DDPM-100 does not hold hundreds of MB of FiLM outputs at once.
+    MAX_PRECOMPUTED_FILM_ROWS = 4096
+
     def _prepare_sampling(self, ctx: dict[str, Any], timesteps: torch.Tensor) -> dict[str, Any]:
-        """Hook run once per chunk before the denoising loop (e.g. to precompute conditioning)."""
-        return ctx
+        """Run once per chunk before the denoising loop: the FiLM conditioning of every step.
+
+        The timesteps are known in advance and FiLM depends only on them and the observation, so
+        one batched pass reads the FiLM weights once instead of once per step (at batch 1 each
+        step's small products would otherwise run at a fraction of the memory bandwidth).
+        """
+        films = self._precompute_film(timesteps, ctx)
+        return ctx if films is None else {**ctx, "film": {int(t): f for t, f in zip(timesteps, films)}}
+
+    def _precompute_film(self, timesteps: torch.Tensor, ctx: dict[str, Any]) -> list | None:
+        """Per timestep, the network's FiLM parameters for ``ctx`` (None: compute them in each step)."""
+        return None
+
+    @staticmethod
+    def _film_of(ctx: dict[str, Any], t: torch.Tensor) -> Any:
+        """The precomputed FiLM parameters of timestep ``t`` (a 0-d tensor), or None."""
+        return ctx["film"].get(int(t)) if "film" in ctx and t.dim() == 0 else None
 
     def normalization_dict(self) -> dict[str, Any]:
         raise NotImplementedError

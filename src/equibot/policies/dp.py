@@ -80,5 +80,10 @@ class DiffusionPolicy(DiffusionPolicyBase):
     def from_canonical(self, x: torch.Tensor, ctx: dict[str, torch.Tensor]) -> torch.Tensor:
         return self.action_normalizer.unnormalize(x)
 
-    def _predict_noise(self, x_t: torch.Tensor, t: torch.Tensor, ctx: dict[str, torch.Tensor]) -> torch.Tensor:
-        return self.noise_pred_net(x_t, t, ctx["global_cond"])
+    def _precompute_film(self, timesteps: torch.Tensor, ctx: dict[str, Any]) -> list | None:
+        if len(timesteps) * ctx["global_cond"].shape[0] > self.MAX_PRECOMPUTED_FILM_ROWS:
+            return None
+        return self.noise_pred_net.precompute_film(timesteps, ctx["global_cond"])
+
+    def _predict_noise(self, x_t: torch.Tensor, t: torch.Tensor, ctx: dict[str, Any]) -> torch.Tensor:
+        return self.noise_pred_net(x_t, t, ctx["global_cond"], film=self._film_of(ctx, t))

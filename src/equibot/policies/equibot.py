@@ -159,19 +159,14 @@ class EquiBotPolicy(DiffusionPolicyBase):
         v = r.canonicalize(r.vectors(x), ctx["center"], ctx["scale"], inverse=True)
         return self.action_normalizer.unnormalize(r.assemble(v, r.scalars(x), x.shape[-1]))
 
-    # Precompute FiLM for all denoising steps only up to this many (steps x batch) rows, so that a
-    # large batch with DDPM-100 does not hold hundreds of MB of FiLM outputs at once.
-    MAX_PRECOMPUTED_FILM_ROWS = 4096
-
-    def _prepare_sampling(self, ctx: dict[str, Any], timesteps: torch.Tensor) -> dict[str, Any]:
+    def _precompute_film(self, timesteps: torch.Tensor, ctx: dict[str, Any]) -> list | None:
         if len(timesteps) * ctx["cond"].shape[0] > self.MAX_PRECOMPUTED_FILM_ROWS:
-            return ctx
-        films = self.noise_pred_net.precompute_film(timesteps, ctx["cond"], ctx["scalar_cond"])
-        return {**ctx, "film": {int(t): f for t, f in zip(timesteps, films)}}
+            return None
+        return self.noise_pred_net.precompute_film(timesteps, ctx["cond"], ctx["scalar_cond"])
 
     def _predict_noise(self, x_t: torch.Tensor, t: torch.Tensor, ctx: dict[str, Any]) -> torch.Tensor:
         r = self.action_routing
         scalars = r.scalars(x_t) if r.num_scalars else None
-        film = ctx["film"].get(int(t)) if "film" in ctx and t.dim() == 0 else None
+        film = self._film_of(ctx, t)
         eps_vec, eps_scalar = self.noise_pred_net(r.vectors(x_t), t, scalars, ctx["cond"], ctx["scalar_cond"], film=film)
         return r.assemble(eps_vec, eps_scalar, x_t.shape[-1])
