@@ -66,7 +66,7 @@ def test_bad_input_gets_a_message_not_a_trace(tmp_path, capsys):
 
 def test_augmentation_transforms_a_sample_consistently(demos):
     task = get_task("pusht")
-    base = WindowDataset(demos, 2, 16, num_points=16)
+    base = WindowDataset(demos, 2, 16, num_points=8)
     aug = AugmentationConfig.for_workspace(task.workspace_center, task.workspace_size)
     ds = AugmentedWindows(base, aug)
     ds.reseed(7)
@@ -76,9 +76,10 @@ def test_augmentation_transforms_a_sample_consistently(demos):
     g = aug.sample(np.random.default_rng([7, 0xA06]))
     assert torch.allclose(out["pc"], g.apply_points(raw["pc"]), atol=1e-3)
     assert torch.allclose(out["action"], g.apply(task.action_layout, raw["action"]), atol=1e-3)
+    assert torch.allclose(out["state"], g.apply(task.state_layout, raw["state"]), atol=1e-3)  # the goal axis turns
     # the relation between agent, block and targets is a similarity: distances scale uniformly
-    d_raw = torch.cdist(raw["pc"][0], raw["state"][:1])
-    d_aug = torch.cdist(out["pc"][0], out["state"][:1])
+    d_raw = torch.cdist(raw["pc"][0], raw["state"][:1, :3])
+    d_aug = torch.cdist(out["pc"][0], out["state"][:1, :3])
     assert torch.allclose(d_aug, g.scale * d_raw, rtol=1e-3)
     assert isinstance(g, SIM3) and 0.5 <= g.scale <= 1.5
 
@@ -87,6 +88,6 @@ def test_every_method_builds_for_the_task():
     task = get_task("pusht")
     for name in METHODS:
         policy = build_policy(task, get_method(name))
-        assert policy.config.state_layout == task.state_layout and policy.config.num_points == 16
+        assert policy.config.state_layout == task.state_layout and policy.config.num_points == 8
     with pytest.raises(ValueError, match="unknown task"):
         get_task("laundry")

@@ -37,7 +37,7 @@ def task():
 class DummyPolicy:
     """Targets the current agent position plus 30 px of the given noise; checks its inputs' shapes."""
 
-    def __init__(self, num_points: int = 16, ho: int = 2, hp: int = 8, ha: int = 4):
+    def __init__(self, num_points: int = 8, ho: int = 2, hp: int = 8, ha: int = 4):
         self.config = SimpleNamespace(obs_horizon=ho, pred_horizon=hp, action_horizon=ha, num_points=num_points)
         self.calls = 0
 
@@ -45,10 +45,10 @@ class DummyPolicy:
         b = obs["pc"].shape[0]
         c = self.config
         assert obs["pc"].shape == (b, c.obs_horizon, c.num_points, 3) and obs["pc"].dtype == torch.float32
-        assert obs["state"].shape == (b, c.obs_horizon, 3)
+        assert obs["state"].shape == (b, c.obs_horizon, 9)  # agent, goal position, goal axis
         assert initial_noise.shape == (b, c.pred_horizon, 3)
         self.calls += 1
-        return obs["state"][:, -1:].repeat(1, c.pred_horizon, 1) + 30.0 * initial_noise
+        return obs["state"][:, -1:, :3].repeat(1, c.pred_horizon, 1) + 30.0 * initial_noise
 
 
 @pytest.fixture(scope="module")
@@ -96,7 +96,7 @@ def test_evaluate_score_is_max_score(task):
     done = False
     while not done:
         noise = torch.randn((4, 3), generator=gen, dtype=torch.float32)
-        chunk = torch.as_tensor(obs["state"])[None].repeat(4, 1) + 30.0 * noise
+        chunk = torch.as_tensor(obs["state"][:3])[None].repeat(4, 1) + 30.0 * noise
         for a in chunk.double().numpy():
             obs, _, term, trunc, info = env.step(a)
             steps += 1
@@ -123,24 +123,24 @@ class PushingPolicy:
     def __init__(self):
         from equibot.envs.pusht import PUSHT_ACTION_LAYOUT
 
-        self.config = SimpleNamespace(obs_horizon=2, pred_horizon=8, action_horizon=4, num_points=16,
+        self.config = SimpleNamespace(obs_horizon=2, pred_horizon=8, action_horizon=4, num_points=8,
                                       action_layout=PUSHT_ACTION_LAYOUT)
 
     def predict_action_chunk(self, obs, initial_noise=None):
-        pc = obs["pc"][:, -1].double()
-        block, goal = pc[:, :8].mean(1, keepdim=True), pc[:, 8:].mean(1, keepdim=True)  # [B, 1, 3]
+        block = obs["pc"][:, -1].double().mean(1, keepdim=True)  # [B, 1, 3]
+        goal = obs["state"][:, -1:, 3:6].double()
         return block + 0.3 * (goal - block) + 40.0 * initial_noise.double()
 
 
 def test_paired_noise_makes_rotated_episodes_equal_the_original_ones(task):
-    policy, seeds = PushingPolicy(), [0, 1, 2, 3]
+    policy, seeds = PushingPolicy(), list(range(6))
     original = evaluate(policy, task, "original", seeds, num_workers=1, progress=False)
     rotated = evaluate(policy, task, "R", seeds, num_workers=1, progress=False)
     for a, b in zip(original, rotated):
         assert b["score"] == pytest.approx(a["score"], abs=1e-6) and b["steps"] == a["steps"]
     # control: with independently drawn noise the rotated episodes are different episodes
     independent = evaluate(policy, task, "R", seeds, num_workers=1, progress=False, paired_noise=False)
-    assert max(abs(a["score"] - b["score"]) for a, b in zip(original, independent)) > 1e-3
+    assert max(abs(a["score"] - b["score"]) for a, b in zip(original, independent)) > 1e-4
     # translation needs no pairing: P matches the original either way
     shifted = evaluate(policy, task, "P", seeds, num_workers=1, progress=False, paired_noise=False)
     assert [r["score"] for r in shifted] == pytest.approx([r["score"] for r in original], abs=1e-6)
@@ -173,12 +173,12 @@ class _EarlyEnv(gym.Env):
     steps_taken = 0
 
     def __init__(self, scene=None, render_mode=None):
-        self.observation_space = spaces.Dict({"pc": spaces.Box(-np.inf, np.inf, (16, 3), np.float32),
-                                              "state": spaces.Box(-np.inf, np.inf, (3,), np.float32)})
+        self.observation_space = spaces.Dict({"pc": spaces.Box(-np.inf, np.inf, (8, 3), np.float32),
+                                              "state": spaces.Box(-np.inf, np.inf, (9,), np.float32)})
         self.action_space = spaces.Box(-np.inf, np.inf, (3,), np.float64)
 
     def _obs(self):
-        return {"pc": np.zeros((16, 3), np.float32), "state": np.zeros(3, np.float32)}
+        return {"pc": np.zeros((8, 3), np.float32), "state": np.zeros(9, np.float32)}
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)

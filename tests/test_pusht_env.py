@@ -48,16 +48,19 @@ def _expert_actions(seed: int, n: int) -> np.ndarray:
 def test_spaces_layouts_and_registration() -> None:
     env = PushTEnv()
     obs, info = env.reset(seed=0)
-    assert obs["pc"].shape == (16, 3) and obs["pc"].dtype == np.float32
-    assert obs["state"].shape == (3,) and obs["state"].dtype == np.float32
-    assert np.all(obs["pc"][:, 2] == 0) and obs["state"][2] == 0
+    assert obs["pc"].shape == (8, 3) and obs["pc"].dtype == np.float32
+    assert obs["state"].shape == (9,) and obs["state"].dtype == np.float32
+    assert np.all(obs["pc"][:, 2] == 0) and np.all(obs["state"][[2, 5, 8]] == 0)
     assert env.observation_space.contains(obs)
     assert set(info) >= {"score", "max_score", "success"}
-    assert PUSHT_STATE_LAYOUT.size == 3 and PUSHT_STATE_LAYOUT.fields[0].kind == "point"
+    assert [(f.name, f.kind) for f in PUSHT_STATE_LAYOUT.fields] == [
+        ("agent_pos", "point"), ("goal_pos", "point"), ("goal_axis", "direction")]
+    # the canonical goal: at (256, 256), its stem pointing along the block frame's +y turned by pi/4
+    np.testing.assert_allclose(obs["state"][3:], [256, 256, 0, -math.sqrt(0.5), math.sqrt(0.5), 0], atol=1e-6)
     assert PUSHT_ACTION_LAYOUT.size == 3 and PUSHT_ACTION_LAYOUT.fields[0].kind == "point"
     made = gym.make("equibot/PushT-v0")
     o, _ = made.reset(seed=1)
-    assert o["pc"].shape == (16, 3)
+    assert o["pc"].shape == (8, 3)
     img = env.render()
     assert img.shape == (256, 256, 3) and img.dtype == np.uint8 and img.std() > 0
 
@@ -140,9 +143,9 @@ def test_similarity_scenes_are_exactly_transformed(setup: str) -> None:
     obs_t = _rollout(env, g.apply_points(actions), seed)
     size = 512.0 * g.scale
     for o, t in zip(obs_o, obs_t):
-        for key in ("pc", "state"):
-            want = g.apply_points(o[key].astype(np.float64))
-            np.testing.assert_allclose(t[key], want, rtol=0, atol=1e-4 * size)
+        np.testing.assert_allclose(t["pc"], g.apply_points(o["pc"].astype(np.float64)), rtol=0, atol=1e-4 * size)
+        want = g.apply(PUSHT_STATE_LAYOUT, o["state"].astype(np.float64))  # agent and goal move, the axis turns
+        np.testing.assert_allclose(t["state"], want, rtol=0, atol=1e-4 * size)
     # the episode really pushed the block, and the score is the same
     assert np.abs(obs_o[-1]["pc"][:8] - obs_o[0]["pc"][:8]).max() > 5.0
     assert env.coverage() == pytest.approx(base.coverage(), abs=1e-6)
@@ -157,16 +160,21 @@ def test_nonuniform_scale_builds_a_stretched_scene() -> None:
     obs, info = env.reset(seed=2, options={"scene_transform": t, "reset_to_state": [60.0, 450.0, *GOAL_POSE]})
     assert info["score"] == pytest.approx(1.0, abs=1e-9)
     pc = obs["pc"].astype(np.float64)
-    np.testing.assert_allclose(pc[:8], pc[8:], atol=1e-3)  # the block sits on the goal
     # outline edges: bar bottom 120 * sx, bar side 30 * sy, stem top 30 * sx, stem side 90 * sy
-    edge = np.linalg.norm(np.diff(pc[:8], axis=0, append=pc[:1]), axis=1)
+    edge = np.linalg.norm(np.diff(pc, axis=0, append=pc[:1]), axis=1)
     np.testing.assert_allclose(edge[[0, 1, 4, 3]], [120 * 1.3, 30 * 1.1, 30 * 1.3, 90 * 1.1], rtol=1e-5)
-    # the goal sits where the scene transform maps the canonical goal position
-    # (the goal's body origin is the midpoint of its outline corners 0 and 1, (-60, 0) and (60, 0))
-    np.testing.assert_allclose((pc[8] + pc[9]) / 2, t.apply_points(np.array([256.0, 256.0, 0.0])), atol=1e-3)
+    # the goal sits where the scene transform maps the canonical goal position; the block on the
+    # goal has its body origin (the midpoint of outline corners 0 and 1) there too
+    goal = t.apply_points(np.array([256.0, 256.0, 0.0]))
+    np.testing.assert_allclose(obs["state"][3:6], goal, atol=1e-3)
+    np.testing.assert_allclose((pc[0] + pc[1]) / 2, goal, atol=1e-3)
+    # the goal axis points along the stem: from the bar's midpoint towards the stem's end
+    stem_end = (pc[4] + pc[5]) / 2
+    axis = (stem_end - goal) / np.linalg.norm(stem_end - goal)
+    np.testing.assert_allclose(obs["state"][6:], axis, atol=1e-5)
     # positions of the layout are mapped by the scene transform
     obs, _ = env.reset(seed=2, options={"scene_transform": t, "reset_to_state": [100.0, 120.0, *GOAL_POSE]})
-    np.testing.assert_allclose(obs["state"], t.apply_points(np.array([100.0, 120.0, 0.0])), atol=1e-3)
+    np.testing.assert_allclose(obs["state"][:3], t.apply_points(np.array([100.0, 120.0, 0.0])), atol=1e-3)
     assert env.agent_radius_world == pytest.approx(15.0 * math.sqrt(1.3 * 1.1))
 
 
@@ -184,7 +192,7 @@ def test_scene_sampling_follows_env_rng() -> None:
     a, _ = PushTEnv().reset(seed=11)
     b = PushTEnv(scene=get_setup("P"))
     ob, _ = b.reset(seed=11)
-    np.testing.assert_allclose(b.world_to_canonical(ob["state"]), a["state"], atol=1e-3)
+    np.testing.assert_allclose(b.world_to_canonical(ob["state"][:3]), a["state"][:3], atol=1e-3)
 
 
 def test_expert_succeeds_and_episode_format() -> None:
@@ -192,7 +200,7 @@ def test_expert_succeeds_and_episode_format() -> None:
     assert sum(e["success"] for e in eps) >= 2
     for e in eps:
         T = len(e["action"])
-        assert e["pc"].shape == (T, 16, 3) and e["state"].shape == (T, 3) and e["action"].shape == (T, 3)
+        assert e["pc"].shape == (T, 8, 3) and e["state"].shape == (T, 9) and e["action"].shape == (T, 3)
         assert e["pc"].dtype == np.float32 and 0.0 <= e["score"] <= 1.0
         assert T <= 300
     # multi-modal: pushes come from both sides of the T (local -x and +x halves)

@@ -135,7 +135,7 @@ def _pusht() -> TaskSpec:
     def make_env(scene=None, render_mode=None):
         return PushTEnv(scene=scene, horizon=300, render_mode=render_mode)
 
-    # The paper uses 2 encoder layers for Push T (its cloud has 16 points: the block's and the goal's corners).
+    # The paper uses 2 encoder layers for Push T (its cloud is the block's 8 corners; the goal is in the state).
     common = dict(encoder_layers=2, down_dims=(32, 64, 128), noise_scheduler="ddim", num_inference_steps=8)
     return TaskSpec(
         name="pusht",
@@ -143,7 +143,7 @@ def _pusht() -> TaskSpec:
         generate_episode=generate_episode,
         state_layout=PUSHT_STATE_LAYOUT,
         action_layout=PUSHT_ACTION_LAYOUT,
-        num_points=16,
+        num_points=8,
         max_episode_steps=300,
         workspace_center=np.asarray(WORKSPACE_CENTER, dtype=np.float64),
         workspace_size=float(WORKSPACE_SIZE),

@@ -40,13 +40,17 @@ Everything lies on the ground plane z = 0 of 3-D space, as in the paper. Three f
   scale-free) are kept. Then world = (yaw + offset) · sim. The score, an area fraction, is
   invariant to all of this.
 
-Observation ``{"pc": float32 [16, 3], "state": float32 [3]}`` in the world frame:
-``pc[:8]`` are the 8 outline corners of the block's T (in the order of ``T_OUTLINE``),
-``pc[8:]`` the 8 corners of the goal T. The goal is part of the observation on purpose: in a
-rotated, scaled or shifted scene the goal moves with the scene, and no equivariant (or any)
-policy could find it otherwise. ``state`` is the agent's position (x, y, 0), laid out by
-:data:`PUSHT_STATE_LAYOUT`. Action: float [3], the absolute target position of the agent in the
-world frame (z is ignored), laid out by :data:`PUSHT_ACTION_LAYOUT`.
+Observation ``{"pc": float32 [8, 3], "state": float32 [9]}`` in the world frame: ``pc`` are the
+8 outline corners of the block's T (in the order of ``T_OUTLINE``), as in the paper; ``state``,
+laid out by :data:`PUSHT_STATE_LAYOUT`, is the agent's position (a point), the goal T's position
+(a point: the origin of its pose) and the goal's axis (a direction: the unit vector along its stem,
+the block frame's +y). The goal is observed on purpose: in a rotated, scaled or shifted scene it
+moves with the scene, and no equivariant (or any) policy could find it otherwise. It is a pair of
+state fields, not more points of the cloud, because the cloud is an unordered set: a
+permutation-invariant encoder could not tell the goal T's corners from the block's, and an
+equivariant policy (which cannot use the goal's fixed position in the original scene, as Diffusion
+Policy can) would not know which T to push. Action: float [3], the absolute target position of
+the agent in the world frame (z is ignored), laid out by :data:`PUSHT_ACTION_LAYOUT`.
 """
 
 from __future__ import annotations
@@ -82,7 +86,7 @@ __all__ = [
     "control_step",
 ]
 
-PUSHT_STATE_LAYOUT = Layout([("agent_pos", "point")])
+PUSHT_STATE_LAYOUT = Layout([("agent_pos", "point"), ("goal_pos", "point"), ("goal_axis", "direction")])
 PUSHT_ACTION_LAYOUT = Layout([("target_pos", "point")])
 
 WORKSPACE_SIZE = 512.0
@@ -377,8 +381,8 @@ class PushTEnv(gym.Env):
 
         self.observation_space = spaces.Dict(
             {
-                "pc": spaces.Box(-np.inf, np.inf, shape=(16, 3), dtype=np.float32),
-                "state": spaces.Box(-np.inf, np.inf, shape=(3,), dtype=np.float32),
+                "pc": spaces.Box(-np.inf, np.inf, shape=(8, 3), dtype=np.float32),
+                "state": spaces.Box(-np.inf, np.inf, shape=(PUSHT_STATE_LAYOUT.size,), dtype=np.float32),
             }
         )
         if scene is None or scene == SceneRandomization():
@@ -392,7 +396,7 @@ class PushTEnv(gym.Env):
         self._space: pymunk.Space | None = None
         self._agent: pymunk.Body | None = None
         self._block: pymunk.Body | None = None
-        self._goal_pc: np.ndarray | None = None
+        self._goal_state: np.ndarray | None = None  # [6] goal position and axis, world frame
         self._steps = 0
         self._score = 0.0
         self._max_score = 0.0
@@ -494,8 +498,10 @@ class PushTEnv(gym.Env):
         self._space, self._agent, self._block = build_space(geom, self.contact_friction)
         set_sim_state(self._agent, self._block, geom.layout(state[:2]), [*geom.layout(state[2:4]), state[4]])
         self._space.step(1.0 / SIM_HZ)  # as DP: one physics step to let the state take effect
-        gpc = geom.sim_points_to_world(pose_points(geom.goal_pose, geom.outline_local))
-        self._goal_pc = gpc.astype(np.float32)
+        x, y, theta = geom.goal_pose
+        goal_pos = geom.sim_points_to_world(np.array([x, y]))
+        goal_axis = geom.sim_to_world.rotation @ np.array([-math.sin(theta), math.cos(theta), 0.0])  # block frame +y
+        self._goal_state = np.concatenate([goal_pos, goal_axis]).astype(np.float32)
         self._steps = 0
         self._last_action = None
         self._score = self.coverage()
@@ -521,10 +527,9 @@ class PushTEnv(gym.Env):
 
     def _obs(self) -> dict[str, np.ndarray]:
         g = self._geom
-        block_pc = g.sim_points_to_world(pose_points(block_pose_of(self._block), g.outline_local))
-        pc = np.concatenate([block_pc.astype(np.float32), self._goal_pc], axis=0)
-        state = g.sim_points_to_world(np.array(self._agent.position)).astype(np.float32)
-        return {"pc": pc, "state": state}
+        pc = g.sim_points_to_world(pose_points(block_pose_of(self._block), g.outline_local)).astype(np.float32)
+        agent = g.sim_points_to_world(np.array(self._agent.position)).astype(np.float32)
+        return {"pc": pc, "state": np.concatenate([agent, self._goal_state])}
 
     def _info(self) -> dict[str, Any]:
         return {

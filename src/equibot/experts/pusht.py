@@ -355,7 +355,7 @@ def generate_episode(
 ) -> dict[str, Any]:
     """Roll out the expert for one episode of Push T.
 
-    Returns a dict with ``pc`` float32 [T, 16, 3], ``state`` float32 [T, 3] (the observations
+    Returns a dict with ``pc`` float32 [T, 8, 3], ``state`` float32 [T, 9] (the observations
     before each action), ``action`` float32 [T, 3] (world-frame absolute targets), ``success``
     (final coverage >= 0.95), ``score`` (final coverage), ``max_score``, ``seed``, ``n_steps`` and
     ``seconds`` (wall time). The env is seeded with ``seed`` and the expert with ``seed + 1``.
