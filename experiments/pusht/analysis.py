@@ -6,8 +6,9 @@
   over episodes with the same seed (same initial state, same noise), and the fraction of episodes
   (among those where either score is non-zero) that agree within 0.01. For EquiBot under P (a pure
   translation, which needs no rotation of the noise) translation equivariance predicts agreement up
-  to float32 rounding, which contact dynamics can amplify; rotations would need rotated noise, which
-  the evaluation does not do, so under R episodes differ one by one but not in distribution.
+  to float32 rounding, which contact dynamics can amplify. Under R the episodes agree as well when
+  the evaluation rotates the noise with the scene (``equibot eval``'s default since 2026-12-16); the
+  committed ``analysis.json`` is of runs evaluated before that, with independent noise.
 
     python experiments/pusht/analysis.py --work runs/exp_pusht --out experiments/pusht/analysis.json
 """
