@@ -28,6 +28,7 @@ __all__ = [
     "Upsample1d",
     "ConditionalResidualBlock1D",
     "ConditionalUnet1D",
+    "residual_blocks",
 ]
 
 
@@ -141,6 +142,19 @@ class ConditionalResidualBlock1D(nn.Module):
         return out + self.residual_conv(x)
 
 
+def residual_blocks(unet: nn.Module) -> list[nn.Module]:
+    """Every residual block of a U-Net with DP's topology (``down_modules`` and ``up_modules`` of
+    [res, res, resample], ``mid_modules`` of res), in the order its forward pass uses them: the
+    order of the FiLM parameters that ``precompute_film`` returns."""
+    out = []
+    for res1, res2, _ in unet.down_modules:
+        out += [res1, res2]
+    out += list(unet.mid_modules)
+    for res1, res2, _ in unet.up_modules:
+        out += [res1, res2]
+    return out
+
+
 TimestepLike = Union[int, float, torch.Tensor]
 
 
@@ -233,14 +247,7 @@ class ConditionalUnet1D(nn.Module):
         )
 
     def _blocks(self) -> list[ConditionalResidualBlock1D]:
-        """Every residual block, in the order the forward pass uses them."""
-        out = []
-        for resnet, resnet2, _ in self.down_modules:
-            out += [resnet, resnet2]
-        out += list(self.mid_modules)
-        for resnet, resnet2, _ in self.up_modules:
-            out += [resnet, resnet2]
-        return out
+        return residual_blocks(self)
 
     def _cond(self, timestep: torch.Tensor, global_cond: torch.Tensor) -> torch.Tensor:
         """cat[timestep embedding, global_cond]: timestep [B], global_cond [B, G] -> [B, dsed + G]."""

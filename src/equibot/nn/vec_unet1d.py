@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .unet1d import SinusoidalPosEmb
+from .unet1d import SinusoidalPosEmb, residual_blocks
 from .vn import VecConv1dBlock, VecDownsample1d, VecLinear, VecLinNormAct, VecUpsample1d
 
 
@@ -127,14 +127,7 @@ class VecConditionalUnet1D(nn.Module):
             self.final_linear = VecLinear(d0, 0, s_out=scalar_input_dim)
 
     def _blocks(self) -> list[VecConditionalResidualBlock1D]:
-        """Every residual block, in the order the forward pass uses them."""
-        out = []
-        for res1, res2, _ in self.down_modules:
-            out += [res1, res2]
-        out += list(self.mid_modules)
-        for res1, res2, _ in self.up_modules:
-            out += [res1, res2]
-        return out
+        return residual_blocks(self)
 
     def _scalar_cond(self, timestep: torch.Tensor | int, scalar_cond: torch.Tensor | None, b: int, like: torch.Tensor) -> torch.Tensor:
         t = torch.as_tensor(timestep, device=like.device).to(like.dtype).reshape(-1).expand(b)
