@@ -1,4 +1,4 @@
-"""Speed, memory and FLOPs of EquiBot and Diffusion Policy (a benchmark, not a test).
+r"""Speed, memory and FLOPs of EquiBot and Diffusion Policy (a benchmark, not a test).
 
 Measures, per policy x configuration x dtype:
 

@@ -1,4 +1,4 @@
-"""Score every checkpoint of training runs: a learning curve (how many steps a task needs here).
+r"""Score every checkpoint of training runs: a learning curve (how many steps a task needs here).
 
 For each run, each of its EMA checkpoints (``run/checkpoints/step_*``) and each setup, the
 checkpoint plays ``--episodes`` episodes on the fixed evaluation seeds (100000, 100001, ...; the

@@ -1,4 +1,4 @@
-"""The paper's data-efficiency experiment (Fig. 5) on this machine: success rate against the number
+r"""The paper's data-efficiency experiment (Fig. 5) on this machine: success rate against the number
 of demonstrations, in distribution (the Original setup), per task and method.
 
 Steps, each resumable (re-running the same command skips what is done and continues the rest):

@@ -1,4 +1,4 @@
-"""Reproduce the paper's OOD comparison (Fig. 4) for one task on this machine.
+r"""Reproduce the paper's OOD comparison (Fig. 4) for one task on this machine.
 
 Steps, each resumable (re-running the same command skips what is done and continues the rest):
 

@@ -1,4 +1,4 @@
-"""Reference numbers behind experiments/mobile/README.md, from the evaluated runs.
+r"""Reference numbers behind experiments/mobile/README.md, from the evaluated runs.
 
 * ``do_nothing``: per task and setup, the final reward of a policy whose arms stand still
   (zero velocities, grippers open) through the evaluation's own rollout code, on the same fixed

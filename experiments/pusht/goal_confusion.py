@@ -1,4 +1,4 @@
-"""Does a Push T policy know which T is the block? Where the agent spends its time, in closed loop.
+r"""Does a Push T policy know which T is the block? Where the agent spends its time, in closed loop.
 
 For each checkpoint, ``--episodes`` Original episodes (the evaluation seeds 100000, ...) are rolled
 out with receding horizon (observe 2, predict 16, execute 8), and at every step we record whether

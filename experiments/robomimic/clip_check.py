@@ -1,4 +1,4 @@
-"""Does EquiBot's sample clipping hold back the Robomimic policies? Two measurements:
+r"""Does EquiBot's sample clipping hold back the Robomimic policies? Two measurements:
 
 1. ``canonical_action_norms``: per task, the norm of each demonstration frame's linear velocity in
    the canonical frame EquiBot's diffusion runs in (|v| · target_norm / r, with r the frame's mean
