@@ -19,8 +19,8 @@ Robomimic tasks need the ``[robomimic]`` extra and ``MUJOCO_GL=egl`` (set here w
 
 Example (the committed result; see experiments/robomimic/README.md)::
 
-    python experiments/run_data_efficiency.py --tasks can --out experiments/robomimic --work runs/exp_robomimic \
-        --demos 25 50 100 --steps 1500 --batch-size 16 --seeds 0 --episodes 10 --jobs 2
+    python experiments/run_data_efficiency.py --tasks can square --out experiments/robomimic --work runs/exp_robomimic \
+        --demos 25 50 100 --steps 400 --batch-size 16 --lr 1e-3 --seeds 0 --episodes 5 --jobs 1
 """
 
 from __future__ import annotations

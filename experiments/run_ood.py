@@ -13,10 +13,11 @@ training's state; the same command then continues. For long runs, ``--compile eq
 EquiBot's networks (faster steps after minutes of compilation) and ``--state-every N`` bounds what a
 hard kill loses.
 
-Example (the committed Push T result)::
+Example (the Push T experiment; experiments/pusht/README.md has the exact commands behind its tables)::
 
-    python experiments/run_ood.py --task pusht --out experiments/pusht --work runs/exp_pusht \
-        --demos 200 --steps 3000 --seeds 0 1 --episodes 50 --jobs 2
+    python experiments/run_ood.py --task pusht --out experiments/pusht --work runs/exp_pusht_v2 \
+        --demos 200 --steps 30000 --lr 1e-3 --compile equibot --state-every 1000 \
+        --seeds 0 1 --episodes 50 --jobs 2 --methods dp dp_aug equibot
 """
 
 from __future__ import annotations
