@@ -22,3 +22,32 @@ def test_cli_help_answers(capsys):
         with pytest.raises(SystemExit):
             parser.parse_args([cmd, "--help"])
         assert "usage: equibot" in capsys.readouterr().out
+
+
+def _python_blocks() -> list[str]:
+    readme = (ROOT / "README.md").read_text()
+    return [part.split("```", 1)[0] for part in readme.split("```python")[1:]]
+
+
+def test_readme_python_examples_run(tmp_path, monkeypatch):
+    """The README's Python examples run as written (the training one shortened to 2 steps)."""
+    import numpy as np
+
+    from equibot.data.store import EpisodeStore
+    from equibot.tasks import get_task
+
+    api, training = _python_blocks()
+    monkeypatch.chdir(tmp_path)
+    exec(compile(api, "README-api", "exec"), {})
+    assert (tmp_path / "my_policy" / "config.json").is_file()
+
+    task = get_task("pusht")  # a small random store with Push T's layouts stands in for `equibot demos`
+    rng = np.random.default_rng(0)
+    store = EpisodeStore.create(tmp_path / "data" / "pusht.zarr", task.state_layout, task.action_layout, task.num_points)
+    for length in (20, 25):
+        store.append_episode(rng.normal(size=(length, task.num_points, 3)), rng.normal(size=(length, task.state_layout.size)),
+                             rng.normal(size=(length, task.action_layout.size)))
+    store.close()
+    assert "steps=2000, batch_size=64" in training
+    exec(compile(training.replace("steps=2000, batch_size=64", "steps=2, batch_size=4"), "README-training", "exec"), {})
+    assert (tmp_path / "runs" / "my_run" / "metrics.jsonl").is_file()
