@@ -187,6 +187,29 @@ def test_gemm_conv1d_equals_conv1d_with_gradients(k, stride, pad):
         GemmConv1d(6, 4, 3, groups=2)
 
 
+@pytest.mark.parametrize("k,stride,pad,length", [(4, 2, 1, 4), (4, 2, 1, 1), (3, 1, 1, 5), (5, 3, 2, 6), (2, 2, 0, 3)])
+def test_gemm_conv_transpose1d_equals_conv_transpose1d_with_gradients(k, stride, pad, length):
+    from equibot.nn.conv1d import GemmConvTranspose1d
+
+    torch.manual_seed(0)
+    conv = torch.nn.ConvTranspose1d(6, 4, k, stride, pad).double()
+    gemm = GemmConvTranspose1d(6, 4, k, stride, pad).double()
+    gemm.load_state_dict(conv.state_dict())
+    x = torch.randn(3, 6, length, dtype=torch.float64, requires_grad=True)
+    ref, out = conv(x), gemm(x)
+    assert out.shape == ref.shape and torch.allclose(out, ref, atol=1e-12)
+    weight = torch.randn_like(ref)
+    for a, b in zip(torch.autograd.grad((out * weight).sum(), [x, *gemm.parameters()]),
+                    torch.autograd.grad((ref * weight).sum(), [x, *conv.parameters()])):
+        assert torch.allclose(a, b, atol=1e-10)
+    # control: a kernel flipped in time is a different operator
+    with torch.no_grad():
+        gemm.weight.copy_(gemm.weight.flip(-1))
+    assert not torch.allclose(gemm(x), ref, atol=1e-3)
+    with pytest.raises(ValueError, match="output_padding=0"):
+        GemmConvTranspose1d(6, 4, 3, 2, 1, output_padding=1)
+
+
 def test_encoder_permutation_invariant():
     torch.manual_seed(0)
     enc = PointNetEncoder()

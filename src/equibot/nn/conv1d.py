@@ -7,7 +7,8 @@ For the U-Nets' sequences (L = 4..16) and their channel widths (up to 2048), one
 ``W [O, C·k] @ columns [C·k, B·D·L']`` is several times faster on CPU than the convolution kernels
 in training (``convolution_backward`` for L = 4 runs at a fraction of the GEMM rate), and at batch 1
 the untransposed weight on the left streams fastest. The columns come from :func:`im2col`, whose
-backward adds each tap's gradient into place.
+backward adds each tap's gradient into place. The U-Nets' upsampling (transposed convolutions) is
+the mirror image, :func:`conv_transpose1d`: one GEMM to every tap's contribution, then k strided adds.
 """
 
 from __future__ import annotations
@@ -97,3 +98,45 @@ class GemmConv1d(nn.Conv1d):
         weight = self.weight.reshape(out_ch, in_ch * k)
         out = weight @ cols if self.bias is None else torch.addmm(self.bias[:, None], weight, cols)
         return out.view(out_ch, b, -1).transpose(0, 1)  # [B, O, L']
+
+
+def conv_transpose1d(x: torch.Tensor, weight: torch.Tensor, stride: int, pad: int, bias: torch.Tensor | None = None) -> torch.Tensor:
+    """``F.conv_transpose1d`` over the time axis of x [B, C, D, L] with ``weight`` [C, O, k] (the
+    ``nn.ConvTranspose1d`` layout), applied alike to each of the D rows -> [B, O, D, L'] with
+    L' = (L - 1)·stride - 2·pad + k.
+
+    One product ``weight.reshape(C, O·k)ᵀ @ x`` [O·k, B·D·L] gives every tap's contribution; tap j of
+    input step s lands on output step s·stride + j - pad, so k strided adds assemble the output.
+    Autograd differentiates both steps (two GEMMs and k strided slices in backward), which on CPU is
+    much faster than ``convolution_backward`` for these short sequences, and at batch 1 the
+    product streams the weight once.
+    """
+    b, c, d, length = x.shape
+    _, out_ch, k = weight.shape
+    full = (length - 1) * stride + k
+    z = weight.reshape(c, out_ch * k).t() @ x.transpose(0, 1).reshape(c, b * d * length)  # [O*k, B*D*L]
+    z = z.view(out_ch, k, b, d, length)
+    y = z.new_zeros(out_ch, b, d, full)
+    for j in range(k):
+        y[..., j : j + stride * (length - 1) + 1 : stride] += z[:, j]
+    y = y[..., pad : full - pad]
+    if bias is not None:
+        y = y + bias[:, None, None, None]
+    return y.permute(1, 0, 2, 3)  # [B, O, D, L']
+
+
+class GemmConvTranspose1d(nn.ConvTranspose1d):
+    """``nn.ConvTranspose1d`` (same parameters and names) computed by :func:`conv_transpose1d`.
+
+    x [B, C, L] -> [B, O, L']; groups, dilation and output padding are not supported (the U-Nets
+    use none of them).
+    """
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        if (self.groups != 1 or self.dilation != (1,) or self.output_padding != (0,) or self.padding_mode != "zeros"
+                or isinstance(self.padding, str)):
+            raise ValueError("GemmConvTranspose1d supports groups=1, dilation=1, output_padding=0 and zero padding only")
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return conv_transpose1d(x[:, :, None], self.weight, self.stride[0], self.padding[0], self.bias)[:, :, 0]

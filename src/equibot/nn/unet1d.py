@@ -7,8 +7,9 @@ so a reference checkpoint loads after stripping the ``noise_pred_net.`` prefix.
 Layouts: at the boundary of :class:`ConditionalUnet1D` the action sequence is
 [B, T, C] (time second, action dims last); every block inside works on
 [B, C, T] (channels second, time last), as ``nn.Conv1d`` expects. The convolutions are
-:class:`~equibot.nn.conv1d.GemmConv1d` (``nn.Conv1d`` parameters, computed as im2col + one
-matrix product, much faster in training for these short sequences).
+:class:`~equibot.nn.conv1d.GemmConv1d` and the upsampling ``GemmConvTranspose1d`` (``nn.Conv1d`` /
+``nn.ConvTranspose1d`` parameters, computed as im2col + one matrix product or its mirror image,
+much faster in training for these short sequences).
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from typing import Sequence, Union
 import torch
 from torch import nn
 
-from .conv1d import GemmConv1d
+from .conv1d import GemmConv1d, GemmConvTranspose1d
 
 __all__ = [
     "SinusoidalPosEmb",
@@ -88,7 +89,7 @@ class Upsample1d(nn.Module):
 
     def __init__(self, dim: int) -> None:
         super().__init__()
-        self.conv = nn.ConvTranspose1d(dim, dim, 4, 2, 1)
+        self.conv = GemmConvTranspose1d(dim, dim, 4, 2, 1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.conv(x)

@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .conv1d import im2col
+from .conv1d import conv_transpose1d, im2col
 
 # F.normalize's default eps: a vector shorter than this is treated as zero (direction 0).
 NORM_EPS = 1e-12
@@ -528,17 +528,6 @@ def point_lin_act(
 # --------------------------------------------------------------------------------------------
 
 
-def _fold_xyz(x: torch.Tensor) -> torch.Tensor:
-    """[B, C, 3, L] -> [B*3, C, L] so that one conv kernel acts on each coordinate."""
-    b, c, _, length = x.shape
-    return x.transpose(1, 2).reshape(b * 3, c, length)
-
-
-def _unfold_xyz(y: torch.Tensor, batch: int) -> torch.Tensor:
-    """[B*3, C, L] -> [B, C, 3, L]."""
-    return y.reshape(batch, 3, y.shape[1], y.shape[2]).transpose(1, 2)
-
-
 class VecDownsample1d(nn.Module):
     """Per-coordinate bias-free ``Conv1d`` on [B, C_in, 3, L] -> [B, C_out, 3, L'].
 
@@ -573,10 +562,12 @@ class VecUpsample1d(nn.Module):
 
     def __init__(self, channels: int):
         super().__init__()
+        # The module holds the weight under the reference's name; the forward pass is one GEMM and
+        # four strided adds (equibot.nn.conv1d), faster than the transposed-convolution kernel here.
         self.conv = nn.ConvTranspose1d(channels, channels, 4, 2, 1, bias=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return _unfold_xyz(self.conv(_fold_xyz(x)), x.shape[0])
+        return conv_transpose1d(x, self.conv.weight, self.conv.stride[0], self.conv.padding[0])
 
 
 class VecConv1dBlock(nn.Module):
