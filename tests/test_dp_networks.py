@@ -202,9 +202,13 @@ def test_gemm_conv_transpose1d_equals_conv_transpose1d_with_gradients(k, stride,
     for a, b in zip(torch.autograd.grad((out * weight).sum(), [x, *gemm.parameters()]),
                     torch.autograd.grad((ref * weight).sum(), [x, *conv.parameters()])):
         assert torch.allclose(a, b, atol=1e-10)
-    # control: a kernel flipped in time is a different operator
+    with torch.no_grad():  # inference: the cached contiguous copy of the weight
+        assert torch.allclose(gemm(x), ref, atol=1e-12)
+    # control: a kernel flipped in time is a different operator (and the cached copy follows the update)
     with torch.no_grad():
         gemm.weight.copy_(gemm.weight.flip(-1))
+        conv.weight.copy_(conv.weight.flip(-1))
+        assert torch.allclose(gemm(x), conv(x), atol=1e-12)
     assert not torch.allclose(gemm(x), ref, atol=1e-3)
     with pytest.raises(ValueError, match="output_padding=0"):
         GemmConvTranspose1d(6, 4, 3, 2, 1, output_padding=1)

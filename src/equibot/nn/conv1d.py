@@ -100,7 +100,8 @@ class GemmConv1d(nn.Conv1d):
         return out.view(out_ch, b, -1).transpose(0, 1)  # [B, O, L']
 
 
-def conv_transpose1d(x: torch.Tensor, weight: torch.Tensor, stride: int, pad: int, bias: torch.Tensor | None = None) -> torch.Tensor:
+def conv_transpose1d(x: torch.Tensor, weight: torch.Tensor, stride: int, pad: int, bias: torch.Tensor | None = None,
+                     weight_t: torch.Tensor | None = None) -> torch.Tensor:
     """``F.conv_transpose1d`` over the time axis of x [B, C, D, L] with ``weight`` [C, O, k] (the
     ``nn.ConvTranspose1d`` layout), applied alike to each of the D rows -> [B, O, D, L'] with
     L' = (L - 1)·stride - 2·pad + k.
@@ -108,13 +109,16 @@ def conv_transpose1d(x: torch.Tensor, weight: torch.Tensor, stride: int, pad: in
     One product ``weight.reshape(C, O·k)ᵀ @ x`` [O·k, B·D·L] gives every tap's contribution; tap j of
     input step s lands on output step s·stride + j - pad, so k strided adds assemble the output.
     Autograd differentiates both steps (two GEMMs and k strided slices in backward), which on CPU is
-    much faster than ``convolution_backward`` for these short sequences, and at batch 1 the
-    product streams the weight once.
+    much faster than ``convolution_backward`` for these short sequences. ``weight_t``, the same
+    weight as a contiguous [O·k, C] matrix (see :func:`inference_weight_t`), replaces the
+    transposed view on the left of the product: with the few columns of batch-1 inference a
+    contiguous left operand streams about twice as fast.
     """
     b, c, d, length = x.shape
     _, out_ch, k = weight.shape
     full = (length - 1) * stride + k
-    z = weight.reshape(c, out_ch * k).t() @ x.transpose(0, 1).reshape(c, b * d * length)  # [O*k, B*D*L]
+    left = weight.reshape(c, out_ch * k).t() if weight_t is None else weight_t
+    z = left @ x.transpose(0, 1).reshape(c, b * d * length)  # [O*k, B*D*L]
     z = z.view(out_ch, k, b, d, length)
     y = z.new_zeros(out_ch, b, d, full)
     for j in range(k):
@@ -123,6 +127,23 @@ def conv_transpose1d(x: torch.Tensor, weight: torch.Tensor, stride: int, pad: in
     if bias is not None:
         y = y + bias[:, None, None, None]
     return y.permute(1, 0, 2, 3)  # [B, O, D, L']
+
+
+def inference_weight_t(module: nn.Module, weight: torch.Tensor) -> torch.Tensor | None:
+    """A transposed-convolution ``weight`` [C, O, k] as a contiguous [O·k, C] copy for inference.
+
+    Returns None (use the transposed view) when gradients are enabled or under torch.compile
+    (which plans its own layouts). The copy is cached on ``module`` and remade when the weight's
+    storage, version (an in-place update) or dtype changes; it is not part of the state dict.
+    """
+    if torch.is_grad_enabled() or torch.compiler.is_compiling():
+        return None
+    key = (weight.data_ptr(), weight._version, weight.dtype, weight.device)
+    cached = module.__dict__.get("_inference_weight_t")
+    if cached is None or cached[0] != key:
+        cached = (key, weight.detach().reshape(weight.shape[0], -1).t().contiguous())
+        module.__dict__["_inference_weight_t"] = cached
+    return cached[1]
 
 
 class GemmConvTranspose1d(nn.ConvTranspose1d):
@@ -139,4 +160,5 @@ class GemmConvTranspose1d(nn.ConvTranspose1d):
             raise ValueError("GemmConvTranspose1d supports groups=1, dilation=1, output_padding=0 and zero padding only")
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return conv_transpose1d(x[:, :, None], self.weight, self.stride[0], self.padding[0], self.bias)[:, :, 0]
+        weight_t = inference_weight_t(self, self.weight)
+        return conv_transpose1d(x[:, :, None], self.weight, self.stride[0], self.padding[0], self.bias, weight_t)[:, :, 0]

@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .conv1d import conv_transpose1d, im2col
+from .conv1d import conv_transpose1d, im2col, inference_weight_t
 
 # F.normalize's default eps: a vector shorter than this is treated as zero (direction 0).
 NORM_EPS = 1e-12
@@ -567,7 +567,8 @@ class VecUpsample1d(nn.Module):
         self.conv = nn.ConvTranspose1d(channels, channels, 4, 2, 1, bias=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return conv_transpose1d(x, self.conv.weight, self.conv.stride[0], self.conv.padding[0])
+        w = self.conv.weight
+        return conv_transpose1d(x, w, self.conv.stride[0], self.conv.padding[0], weight_t=inference_weight_t(self, w))
 
 
 class VecConv1dBlock(nn.Module):
