@@ -91,6 +91,29 @@ def load_run_info(path: Path, settings: dict) -> dict:
     return info
 
 
+def training_seconds(run_dir: Path) -> float | None:
+    """Time a run spent training, from its own ``metrics.jsonl``, whichever processes trained it.
+
+    The sum of the wall-clock gaps between consecutive logged steps; a gap much longer than its
+    steps take at the logged rate (the run was stopped and resumed later) counts as those steps at
+    that rate. Steps done after the last saved state of a killed process are not counted (they
+    were not logged, or are logged again by the resumed one). None when the run has no metrics yet.
+    """
+    path = Path(run_dir) / "metrics.jsonl"
+    if not path.is_file():
+        return None
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    total = 0.0
+    for prev, row in zip(rows, rows[1:]):
+        steps = row["step"] - prev["step"]
+        if steps <= 0:
+            continue
+        expected = steps / max(row.get("steps_per_s") or 0.0, 1e-6)
+        gap = row["time"] - prev["time"]
+        total += gap if 0 <= gap <= 5 * expected + 30 else expected
+    return total
+
+
 def save_run_info(path: Path, info: dict) -> None:
     tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(info, indent=2) + "\n")

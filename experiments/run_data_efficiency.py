@@ -32,7 +32,9 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from _runner import EQUIBOT, add_training_options, forward_stop_signals, load_run_info, save_run_info, sh, train_overrides
+from _runner import (
+    EQUIBOT, add_training_options, forward_stop_signals, load_run_info, save_run_info, sh, train_overrides, training_seconds,
+)
 
 
 def heldout_error(run: Path, data: Path, episodes, num_windows: int) -> dict:
@@ -227,6 +229,7 @@ def main() -> None:
             {"/".join(f"{x}" for x in k): v for k, v in heldout.items()}, indent=1) + "\n")
     md = write_data_efficiency_results(results, out, title, notes=notes)
     durations["total_this_invocation"] = time.perf_counter() - t0
+    info["training_s_from_metrics"] = {"/".join(map(str, k)): training_seconds(run) for k, run in runs.items()}
     save_run_info(info_path, info)
     print(md)
     print(json.dumps({k: round(v) for k, v in durations.items()}, indent=1))

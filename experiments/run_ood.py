@@ -27,7 +27,9 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from _runner import EQUIBOT, add_training_options, forward_stop_signals, load_run_info, save_run_info, sh, train_overrides
+from _runner import (
+    EQUIBOT, add_training_options, forward_stop_signals, load_run_info, save_run_info, sh, train_overrides, training_seconds,
+)
 
 
 def main() -> None:
@@ -86,6 +88,7 @@ def main() -> None:
         save_run_info(info_path, info)
         for key, dt in pool.map(evaluate, runs):
             durations[f"eval_{key[0]}_s{key[1]}"] = durations.get(f"eval_{key[0]}_s{key[1]}", 0) + dt
+    info["training_s_from_metrics"] = {f"{m}_s{s}": training_seconds(run) for (m, s), run in runs.items()}
     sh(exe + ["report", "--runs", *map(str, runs.values()), "--out", str(out), "--setups", *args.setups,
               "--title", f"{args.task}: {args.demos} demos, {args.steps} steps, seeds {args.seeds}, {args.episodes} episodes/setup"], log)
     durations["total_this_invocation"] = time.perf_counter() - t0
