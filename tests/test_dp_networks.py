@@ -168,6 +168,17 @@ def test_encoder_matches_conv1d_definition():
         assert torch.allclose(a, b, atol=1e-10)
 
 
+def _assert_same_function_and_gradients(module, reference, x):
+    """module(x) equals reference(x), and so do the gradients of x and of the parameters; returns reference(x)."""
+    ref, out = reference(x), module(x)
+    assert out.shape == ref.shape and torch.allclose(out, ref, atol=1e-12)
+    weight = torch.randn_like(ref)
+    for a, b in zip(torch.autograd.grad((out * weight).sum(), [x, *module.parameters()]),
+                    torch.autograd.grad((ref * weight).sum(), [x, *reference.parameters()])):
+        assert torch.allclose(a, b, atol=1e-10)
+    return ref.detach()
+
+
 @pytest.mark.parametrize("k,stride,pad", [(5, 1, 2), (3, 2, 1), (1, 1, 0)])
 def test_gemm_conv1d_equals_conv1d_with_gradients(k, stride, pad):
     from equibot.nn.conv1d import GemmConv1d
@@ -177,12 +188,7 @@ def test_gemm_conv1d_equals_conv1d_with_gradients(k, stride, pad):
     gemm = GemmConv1d(6, 4, k, stride, pad).double()
     gemm.load_state_dict(conv.state_dict())
     x = torch.randn(3, 6, 16, dtype=torch.float64, requires_grad=True)
-    ref, out = conv(x), gemm(x)
-    assert out.shape == ref.shape and torch.allclose(out, ref, atol=1e-12)
-    weight = torch.randn_like(ref)
-    for a, b in zip(torch.autograd.grad((out * weight).sum(), [x, *gemm.parameters()]),
-                    torch.autograd.grad((ref * weight).sum(), [x, *conv.parameters()])):
-        assert torch.allclose(a, b, atol=1e-10)
+    _assert_same_function_and_gradients(gemm, conv, x)
     with pytest.raises(ValueError, match="groups=1"):
         GemmConv1d(6, 4, 3, groups=2)
 
@@ -196,12 +202,7 @@ def test_gemm_conv_transpose1d_equals_conv_transpose1d_with_gradients(k, stride,
     gemm = GemmConvTranspose1d(6, 4, k, stride, pad).double()
     gemm.load_state_dict(conv.state_dict())
     x = torch.randn(3, 6, length, dtype=torch.float64, requires_grad=True)
-    ref, out = conv(x), gemm(x)
-    assert out.shape == ref.shape and torch.allclose(out, ref, atol=1e-12)
-    weight = torch.randn_like(ref)
-    for a, b in zip(torch.autograd.grad((out * weight).sum(), [x, *gemm.parameters()]),
-                    torch.autograd.grad((ref * weight).sum(), [x, *conv.parameters()])):
-        assert torch.allclose(a, b, atol=1e-10)
+    ref = _assert_same_function_and_gradients(gemm, conv, x)
     with torch.no_grad():  # inference: the cached contiguous copy of the weight
         assert torch.allclose(gemm(x), ref, atol=1e-12)
     # control: a kernel flipped in time is a different operator (and the cached copy follows the update)
