@@ -91,6 +91,9 @@ def heldout_markdown(heldout: dict, args) -> str:
         for m in args.methods:
             cells = []
             for n in sizes:
+                if any((task, m, n, s) not in heldout for s in args.seeds):
+                    cells.append("—")
+                    continue
                 vals = [heldout[(task, m, n, s)]["fields"] for s in args.seeds]
                 cells.append(" / ".join(f"{sum(v[f]['mean'] for v in vals) / len(vals):.3f}" for f in fields))
             lines.append(f"| {task} | {m} | " + " | ".join(cells) + " |")
@@ -101,25 +104,37 @@ def heldout_markdown(heldout: dict, args) -> str:
     return "\n".join(lines) + "\n"
 
 
-def training_summary(run: Path) -> dict:
-    """Last-logged training numbers of a run: mean loss over its last 10 log lines, steps, wall time."""
-    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x.strip()]
+def training_summary(run: Path) -> dict | None:
+    """Last-logged training numbers of a run: mean loss over its last 10 log lines, steps, minutes of
+    training (:func:`training_seconds`, so stopped-and-resumed runs count only their training).
+    None when the run has not logged a step yet."""
+    path = run / "metrics.jsonl"
+    lines = [json.loads(x) for x in path.read_text().splitlines() if x.strip()] if path.is_file() else []
     lines = [x for x in lines if "loss" in x]
+    if not lines:
+        return None
     tail = lines[-10:]
     return {"steps": int(lines[-1]["step"]), "final_loss": sum(x["loss"] for x in tail) / len(tail),
-            "minutes": (lines[-1]["time"] - lines[0]["time"]) / 60.0}
+            "minutes": (training_seconds(run) or 0.0) / 60.0}
+
+
+def summary_text(x: dict | None, steps: int) -> str:
+    if x is None:
+        return "not started"
+    text = f"{x['final_loss']:.3f} ({x['steps']} steps, {x['minutes']:.0f} min)"
+    return text if x["steps"] >= steps else text + f", in progress (of {steps})"
 
 
 def training_markdown(runs: dict, args) -> str:
     sizes = sorted(args.demos)
-    lines = ["## Training (final loss: the mean of the last 10 logged losses; minutes of wall time)", "",
+    lines = ["## Training (final loss: the mean of the last 10 logged losses; minutes of training, from each run's metrics)", "",
              "| Task | Method | " + " | ".join(f"{n} demos" for n in sizes) + " |", "|---|---|" + "---|" * len(sizes)]
     for task in args.tasks:
         for m in args.methods:
             cells = []
             for n in sizes:
                 t = [training_summary(runs[(task, m, n, s)]) for s in args.seeds]
-                cells.append(" / ".join(f"{x['final_loss']:.3f} ({x['steps']} steps, {x['minutes']:.0f} min)" for x in t))
+                cells.append(" / ".join(summary_text(x, args.steps) for x in t))
             lines.append(f"| {task} | {m} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -140,7 +155,8 @@ def main() -> None:
     ap.add_argument("--holdout-windows", type=int, default=256, help="held-out windows scored per run")
     ap.add_argument("--jobs", type=int, default=2, help="demo/training/evaluation processes at a time")
     ap.add_argument("--report-only", action="store_true",
-                    help="only pool the finished runs into the report (each task keeps the steps it was trained with)")
+                    help="only pool the evaluated runs into the report, leaving the others' cells empty "
+                         "(a partial report while training continues; each task keeps the steps it was trained with)")
     args = ap.parse_args()
     forward_stop_signals()
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -202,12 +218,16 @@ def main() -> None:
     from equibot.evaluation.protocol import aggregate
     from equibot.evaluation.report import write_data_efficiency_results
 
+    # after a full invocation every run is evaluated; --report-only may find some still training
+    evaluated = [k for k in keys if (runs[k] / "eval" / "original.json").exists()]
+    if not evaluated:
+        raise SystemExit(f"no run under {work} is evaluated yet; run without --report-only first")
     t = time.perf_counter()
     holdout_eps = range(max(args.demos), max(args.demos) + args.holdout)
-    heldout = {k: heldout_error(runs[k], data[k[0]], holdout_eps, args.holdout_windows) for k in keys} if args.holdout else {}
+    heldout = {k: heldout_error(runs[k], data[k[0]], holdout_eps, args.holdout_windows) for k in evaluated} if args.holdout else {}
     if args.holdout:  # the reference: the best constant prediction
-        for task in args.tasks:
-            first = next(k for k in keys if k[0] == task)
+        for task in {k[0] for k in evaluated}:
+            first = next(k for k in evaluated if k[0] == task)
             heldout[(task, "mean_action")] = mean_action_error(runs[first], data[task], range(max(args.demos)),
                                                                holdout_eps, args.holdout_windows)
     durations["heldout_error"] = time.perf_counter() - t
@@ -217,12 +237,17 @@ def main() -> None:
         for m in args.methods:
             results[task][m] = {}
             for n in sorted(args.demos):
-                cell = aggregate({m: [runs[(task, m, n, s)] for s in args.seeds]}, ["original"])[m]["original"]
-                results[task][m][str(n)] = cell
-    steps = {task: sorted({json.loads((runs[k] / "train_config.json").read_text())["steps"] for k in keys if k[0] == task})
+                if all((task, m, n, s) in evaluated for s in args.seeds):
+                    cell = aggregate({m: [runs[(task, m, n, s)] for s in args.seeds]}, ["original"])[m]["original"]
+                    results[task][m][str(n)] = cell
+    results = {t: {m: row for m, row in bm.items() if row} for t, bm in results.items()}
+    results = {t: bm for t, bm in results.items() if bm}
+    steps = {task: sorted({json.loads((runs[k] / "train_config.json").read_text())["steps"] for k in evaluated if k[0] == task})
              for task in args.tasks}
-    steps_text = "; ".join(f"{task} {'/'.join(map(str, st))} steps" for task, st in steps.items())
+    steps_text = "; ".join(f"{task} {'/'.join(map(str, st))} steps" for task, st in steps.items() if st)
     title = f"Data efficiency, Original setup: {steps_text}, seeds {args.seeds}, {args.episodes} episodes per run"
+    if len(evaluated) < len(keys):
+        title += f" (partial: {len(evaluated)} of {len(keys)} runs evaluated)"
     notes = (heldout_markdown(heldout, args) + "\n" if heldout else "") + training_markdown(runs, args)
     if heldout:
         (out / "heldout_action_error.json").write_text(json.dumps(

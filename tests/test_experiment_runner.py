@@ -25,3 +25,42 @@ def test_training_seconds_counts_steps_not_pauses(tmp_path):
     _write_metrics(tmp_path / "run2", [(10, 1.0, 10.0), (20, 3601.0, 10.0)])
     assert training_seconds(tmp_path / "run2") == pytest.approx(1.0)
     assert training_seconds(tmp_path / "missing") is None
+
+
+def _fake_run(run: Path, steps: int, successes: list[bool] | None) -> None:
+    """A run directory as training and `equibot eval` leave it (no checkpoints: --holdout 0)."""
+    run.mkdir(parents=True)
+    (run / "train_config.json").write_text(json.dumps({"steps": steps}))
+    (run / "metrics.jsonl").write_text("".join(
+        json.dumps({"step": s, "loss": 0.5, "time": float(s), "steps_per_s": 1.0}) + "\n" for s in (1, steps)))
+    if successes is not None:
+        (run / "eval").mkdir()
+        eps = [{"seed": i, "score": float(x), "success": x, "steps": 10, "checkpoint": "step_1"} for i, x in enumerate(successes)]
+        (run / "eval" / "original.json").write_text(json.dumps({"seeds": list(range(len(eps))), "episodes": eps}))
+
+
+def test_data_efficiency_report_only_leaves_unevaluated_cells_empty(tmp_path):
+    import subprocess
+
+    work, out = tmp_path / "work", tmp_path / "out"
+    _fake_run(work / "can" / "equibot_n25_s0", 100, [True, False, True, True])
+    _fake_run(work / "can" / "equibot_n50_s0", 100, [True, True, True, True])
+    _fake_run(work / "can" / "dp_n25_s0", 100, [False, False, False, True])
+    _fake_run(work / "can" / "dp_n50_s0", 60, None)  # still training
+    script = Path(__file__).resolve().parents[1] / "experiments" / "run_data_efficiency.py"
+    proc = subprocess.run([sys.executable, str(script), "--tasks", "can", "--work", str(work), "--out", str(out),
+                           "--demos", "25", "50", "--steps", "100", "--episodes", "4", "--holdout", "0", "--report-only"],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    results = json.loads((out / "results.json").read_text())
+    assert results["can"]["equibot"]["25"]["success_rate"] == pytest.approx(0.75)
+    assert results["can"]["equibot"]["50"]["success_rate"] == pytest.approx(1.0)
+    assert set(results["can"]["dp"]) == {"25"}
+    md = (out / "results.md").read_text()
+    assert "partial: 3 of 4 runs evaluated" in md
+    assert "(60 steps, 1 min), in progress (of 100)" in md
+    # nothing evaluated: a clear message rather than an empty report
+    proc = subprocess.run([sys.executable, str(script), "--tasks", "can", "--work", str(tmp_path / "empty"), "--out",
+                           str(tmp_path / "out2"), "--demos", "25", "--steps", "100", "--holdout", "0", "--report-only"],
+                          capture_output=True, text=True)
+    assert proc.returncode != 0 and "no run under" in proc.stderr
