@@ -323,6 +323,19 @@ def test_evaluate_run_and_aggregate(task, tiny_equibot, tmp_path):
     assert agg["equibot"]["original"] == summarize(out["original"])
 
 
+def test_evaluate_run_one_intermediate_step(task, tiny_equibot, tmp_path):
+    run = tmp_path / "equibot_s0"
+    for step in (10, 20):
+        tiny_equibot.save_pretrained(run / "checkpoints" / f"step_{step:07d}")
+    out = evaluate_run(run, task, ["original"], episodes=1, step=10, num_workers=1, progress=False)
+    assert [e["checkpoint"] for e in out["original"]] == ["step_0000010"]
+    stored = json.loads((run / "eval" / "step_0000010" / "original.json").read_text())
+    assert stored["checkpoints"] == ["step_0000010"]
+    assert not (run / "eval" / "original.json").exists()  # the run's own evaluation is not touched
+    with pytest.raises(FileNotFoundError, match="no checkpoint of step 15; it has step_0000010, step_0000020"):
+        evaluate_run(run, task, ["original"], episodes=1, step=15, progress=False)
+
+
 def test_aggregate_missing_file(tmp_path):
     run = tmp_path / "dp_s1"
     run.mkdir()

@@ -170,7 +170,7 @@ def cmd_eval(a: argparse.Namespace) -> None:
         if a.max_steps:
             task = dataclasses.replace(task, max_episode_steps=a.max_steps)
         res = evaluate_run(Path(run), task, a.setups, a.episodes, a.checkpoints, num_workers=a.workers, num_videos=a.videos,
-                           paired_noise=not a.independent_noise)
+                           paired_noise=not a.independent_noise, step=a.step)
         for setup, eps in res.items():
             s = summarize(eps)
             print(f"{run} {setup}: score {s['mean']:.3f} ± {s['std']:.3f}, success {s['success_rate']:.2f} (n={s['n']})")
@@ -282,6 +282,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--setups", nargs="+", default=["original", "R", "S", "P", "RSP"], choices=SETUP_CHOICES)
     e.add_argument("--episodes", type=int, default=50, help="episodes per setup and checkpoint (the paper: 10)")
     e.add_argument("--checkpoints", type=int, default=1, help="evaluate the last K checkpoints (the paper: 5)")
+    e.add_argument("--step", type=int, default=None, metavar="N",
+                   help="evaluate only the checkpoint of training step N, into <run>/eval/step_<N>/ (an intermediate "
+                        "look, e.g. a learning curve; the run's own eval/ files are left as they are)")
     e.add_argument("--workers", type=int, default=2)
     e.add_argument("--videos", type=int, default=2, help="GIF rollouts to save per setup")
     e.add_argument("--max-steps", type=int, default=None, help="cap episodes at this many steps (smoke tests)")

@@ -63,6 +63,7 @@ def evaluate_run(
     *,
     sample_seed: int = 0,
     paired_noise: bool = True,
+    step: int | None = None,
 ) -> dict:
     """Evaluate the last ``num_checkpoints`` checkpoints of a run on every setup.
 
@@ -77,6 +78,10 @@ def evaluate_run(
         ``{setup: [episode dict, ...]}``, each episode ``{"seed", "score", "success", "steps",
         "checkpoint"}`` (checkpoint: the directory name, e.g. ``"step_0020000"``), ordered by
         checkpoint, then seed.
+
+    With ``step``, only the checkpoint of that training step is evaluated (``num_checkpoints`` is
+    ignored) and everything goes to ``run_dir/eval/step_<step>/`` instead, so an intermediate
+    checkpoint can be looked at (a learning curve) without replacing the run's evaluation.
     """
     run_dir = Path(run_dir)
     task.check_setups(setups)
@@ -95,9 +100,18 @@ def evaluate_run(
             f"{run_dir} has {len(ckpts)} checkpoints, fewer than the {num_checkpoints} requested; evaluating all of them",
             stacklevel=2,
         )
-    ckpts = ckpts[-num_checkpoints:]
-    seeds = list(range(int(seed_base), int(seed_base) + int(episodes)))
     eval_dir = run_dir / "eval"
+    if step is not None:
+        chosen = [c for c in ckpts if c.name == f"step_{int(step):07d}"]
+        if not chosen:
+            raise FileNotFoundError(
+                f"{run_dir} has no checkpoint of step {step}; it has "
+                f"{', '.join(c.name for c in ckpts)} (`equibot train` saves five, one every fifth of its steps)"
+            )
+        ckpts, eval_dir = chosen, eval_dir / chosen[0].name
+    else:
+        ckpts = ckpts[-num_checkpoints:]
+    seeds = list(range(int(seed_base), int(seed_base) + int(episodes)))
     video_dir = eval_dir / "videos"
     eval_dir.mkdir(parents=True, exist_ok=True)
 
@@ -139,7 +153,7 @@ def evaluate_run(
             "noise": "paired" if paired_noise else "independent",
             "episodes": eps,
         }
-        atomic_write_text(eval_file(run_dir, setup), json.dumps(record, indent=1) + "\n")
+        atomic_write_text(eval_dir / f"{setup}.json", json.dumps(record, indent=1) + "\n")
         out[setup] = eps
     return out
 
