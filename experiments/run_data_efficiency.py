@@ -6,7 +6,8 @@ Steps, each resumable (re-running the same command skips what is done and contin
 1. per task, ``max(--demos)`` scripted demonstrations (``equibot demos``); a run trained on N
    demonstrations uses the first N episodes of that store (``equibot train --num-demos N``), so the
    smaller sets are subsets of the larger ones;
-2. training, one run per task x method x N x seed, ``--jobs`` runs at a time, one thread each;
+2. training, one run per task x method x N x seed, ``--jobs`` runs at a time, one thread each, the
+   smallest N first for every method (so a partial report compares methods at the same N);
 3. evaluation of every run on the Original setup with the same fixed episode seeds;
 4. the held-out action error of every run (:mod:`equibot.evaluation.offline`): its executed
    actions against the demonstrator's on ``--holdout`` demonstrations no run was trained on (the
@@ -181,7 +182,9 @@ def main() -> None:
         durations[f"demos_{task}"] = durations.get(f"demos_{task}", 0) + time.perf_counter() - t
         save_run_info(info_path, info)
 
-    keys = [(task, m, n, s) for task in args.tasks for m in args.methods for n in sorted(args.demos) for s in args.seeds]
+    # smallest training sets first, every method at a size before the next size: an interrupted
+    # invocation leaves comparable cells (both methods at 25 demos) rather than one method's curve
+    keys = [(task, m, n, s) for task in args.tasks for n in sorted(args.demos) for m in args.methods for s in args.seeds]
     runs = {k: work / k[0] / f"{k[1]}_n{k[2]}_s{k[3]}" for k in keys}
 
     def train(key):
