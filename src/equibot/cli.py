@@ -151,7 +151,10 @@ def cmd_train(a: argparse.Namespace) -> None:
         print(f"{a.run}: stopped by {out['stopped_by']} at step {out['step']}; its training state is saved, "
               "continue with the same command and --resume", file=sys.stderr)
         sys.exit(130 if out["stopped_by"] == "SIGINT" else 143)
-    print(f"{a.run}: trained to step {out['step']} (last loss {out['last'].get('loss', float('nan')):.4f}, {out['seconds']:.0f} s)")
+    if not out["losses"]:  # resumed at its last step: nothing was trained
+        print(f"{a.run}: already trained to step {out['step']}; nothing to do")
+        return
+    print(f"{a.run}: trained to step {out['step']} (last loss {out['last']['loss']:.4f}, {out['seconds']:.0f} s)")
 
 
 # ------------------------------------------------------------------------------------- eval / report
