@@ -18,10 +18,11 @@ Steps, each resumable (re-running the same command skips what is done and contin
 
 Robomimic tasks need the ``[robomimic]`` extra and ``MUJOCO_GL=egl`` (set here when unset).
 
-Example (the committed result; see experiments/robomimic/README.md)::
+Example (the committed Can result; see experiments/robomimic/README.md)::
 
-    python experiments/run_data_efficiency.py --tasks can square --out experiments/robomimic --work runs/exp_robomimic \
-        --demos 25 50 100 --steps 400 --batch-size 16 --lr 1e-3 --seeds 0 --episodes 5 --jobs 1
+    python experiments/run_data_efficiency.py --tasks can --out experiments/robomimic --work runs/exp_robomimic_v2 \
+        --demos 25 50 100 --steps 20000 --batch-size 16 --lr 1e-3 --compile equibot --state-every 500 \
+        --seeds 0 --episodes 20 --jobs 2
 """
 
 from __future__ import annotations
