@@ -275,7 +275,13 @@ def test_write_task_grid_figure(tmp_path):
         write_task_grid_figure({"fold": {"dp": {"original": {"mean": 1.0}}}}, tmp_path / "bad.png")
 
 
-def test_write_data_efficiency_results(tmp_path):
+def test_write_data_efficiency_results(tmp_path, monkeypatch):
+    import equibot.evaluation.report as report
+
+    figures = []
+    save = report._save_figure
+    monkeypatch.setattr(report, "_save_figure", lambda fig, path: (figures.append(fig), save(fig, path)))
+
     def cell(k, n):
         return summarize([{"score": float(i < k), "success": i < k} for i in range(n)])
 
@@ -298,6 +304,9 @@ def test_write_data_efficiency_results(tmp_path):
     assert f"80 % [{100 * lo:.0f}, {100 * hi:.0f}] (n=10)" in lines[i + 5]
     with Image.open(out / "results.png") as im:
         assert im.format == "PNG" and im.size[0] > 300
+    # one legend names every method, although the last panel (square) has EquiBot only
+    (fig,) = figures
+    assert [t.get_text() for t in fig.axes[-1].get_legend().get_texts()] == ["EquiBot", "DP"]
     with pytest.raises(ValueError, match="demonstration counts"):
         write_data_efficiency_results({"can": {"dp": {"few": cell(1, 2)}}}, tmp_path / "bad", title="x")
     with pytest.raises(ValueError, match="summarize"):

@@ -284,7 +284,11 @@ def write_data_efficiency_results(results: dict, out_dir: Path, title: str, note
 
     tasks = list(results)
     fig = _new_figure(3.4 * len(tasks) + 1.2, 3.2)
+    # one colour per method across panels, and one legend for every method of any panel (a
+    # partial report may have a method in one panel only)
     extra = iter(_EXTRA_COLORS * 4)
+    all_methods = order_methods(dict.fromkeys(m for bm in results.values() for m in bm))
+    colors = {m: METHOD_COLORS.get(m) or next(extra) for m in all_methods}
     for i, task in enumerate(tasks):
         ax = fig.add_subplot(1, len(tasks), i + 1)
         by_method = results[task]
@@ -298,15 +302,20 @@ def write_data_efficiency_results(results: dict, out_dir: Path, title: str, note
             ys = [100 * by_method[m][k]["success_rate"] for k in ks]
             ci = [by_method[m][k].get("success_ci95", (y / 100, y / 100)) for k, y in zip(ks, ys)]
             yerr = [[y - 100 * lo for y, (lo, _) in zip(ys, ci)], [100 * hi - y for y, (_, hi) in zip(ys, ci)]]
-            ax.errorbar(xs, ys, yerr=yerr, marker="o", capsize=3, color=METHOD_COLORS.get(m) or next(extra),
-                        label=method_display_name(m))
+            ax.errorbar(xs, ys, yerr=yerr, marker="o", capsize=3, color=colors[m], label=method_display_name(m))
         ax.set_xticks(counts)
         ax.set_xlabel("demonstrations")
         ax.set_ylabel("success rate (%)")
         ax.set_ylim(-5, 105)
         ax.set_title(task)
         ax.spines[["top", "right"]].set_visible(False)
-    fig.axes[-1].legend(frameon=False, fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    handles = {}
+    for ax in fig.axes:
+        for h, label in zip(*ax.get_legend_handles_labels()):
+            handles.setdefault(label, h)
+    labels = [method_display_name(m) for m in all_methods if method_display_name(m) in handles]
+    fig.axes[-1].legend([handles[x] for x in labels], labels, frameon=False, fontsize=8, loc="upper left",
+                        bbox_to_anchor=(1.0, 1.0))
     fig.suptitle(title, fontsize=9)
     _save_figure(fig, out_dir / "results.png")
     return md
