@@ -174,8 +174,9 @@ def write_task_grid_figure(task_results: dict, path: Path, title: str = "") -> N
         raise ValueError("task_results is empty: pass {task: {method: {setup: cell}}}")
     for results in task_results.values():
         _check(results)
-    methods = order_methods({m for r in task_results.values() for m in r})
-    setups = order_setups({s for r in task_results.values() for row in r.values() for s in row})
+    # dict.fromkeys, not a set: methods and setups outside the known orders keep a reproducible order
+    methods = order_methods(dict.fromkeys(m for r in task_results.values() for m in r))
+    setups = order_setups(dict.fromkeys(s for r in task_results.values() for row in r.values() for s in row))
     fig = _new_figure(max(3.5, 0.9 * len(setups) + 0.6) * len(task_results), 3.2)
     axes = [fig.add_subplot(1, len(task_results), i + 1) for i in range(len(task_results))]
     for ax, (task, results) in zip(axes, task_results.items()):
