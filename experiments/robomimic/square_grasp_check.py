@@ -1,7 +1,7 @@
 """Square: where a policy (or the scripted expert) closes the gripper, and its first yaw command.
 
 For each env seed, one episode of the original scene is rolled out (receding horizon as the
-evaluation: observe 2, predict 16, execute 8; the same noise streams as ``equibot eval``) until
+evaluation: observe 2, predict 16, execute 8; for DDIM policies the same noise as ``equibot eval``) until
 the gripper command first reaches "close" (>= 0.5), then 30 more steps. Recorded per episode:
 
 * ``grip_in_nut_frame_mm``: the grip site relative to the nut's handle site at that moment, in the
