@@ -61,7 +61,11 @@ def _scene(env) -> dict:
 
 
 class _PolicyActor:
-    """Receding-horizon actor for one episode, with ``equibot eval``'s per-episode noise streams."""
+    """Receding-horizon actor for one episode, with ``equibot eval``'s per-episode noise streams.
+
+    Like the policy's own ``reset()`` / ``select_action()``, except that each chunk's initial noise
+    is drawn from the episode's stream (``select_action`` takes only a generator), so a seed's
+    episode here is the one ``equibot eval`` runs for that seed."""
 
     def __init__(self, policy, seed: int, obs: dict):
         from equibot.evaluation.rollout import episode_streams, subsample_cloud
