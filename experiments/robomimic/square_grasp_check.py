@@ -1,8 +1,9 @@
 """Square: where a policy (or the scripted expert) closes the gripper, and its first yaw command.
 
 For each env seed, one episode of the original scene is rolled out (receding horizon as the
-evaluation: observe 2, predict 16, execute 8; for DDIM policies the same noise as ``equibot eval``) until
-the gripper command first reaches "close" (>= 0.5), then 30 more steps. Recorded per episode:
+evaluation: observe 2, predict 16, execute 8 or ``--action-horizon``; for DDIM policies the same
+noise as ``equibot eval``) until the gripper command first reaches "close" (>= 0.5), then 30 more
+steps. Recorded per episode:
 
 * ``grip_in_nut_frame_mm``: the grip site relative to the nut's handle site at that moment, in the
   nut's frame (x along the handle, outwards from the hole; y across it; z up), millimetres;
@@ -12,16 +13,18 @@ the gripper command first reaches "close" (>= 0.5), then 30 more steps. Recorded
   policy, of the first action of ``--samples`` diffusion samples (their spread shows whether the
   policy's turn depends on the scene); ``expert_first_wz``: the scripted expert's in the same scene.
 
-The demonstrations were made with env seeds 0, 1, 2, ..., so seeds 0–24 are scenes of the
-25-demonstration training set and 100000+ are the evaluation's. ``--stores`` adds, per episode
+A store's demonstrations come from env seeds 0, 1, 2, ... with the failed ones skipped (its
+``episode_seed`` says which), so the first 25 seeds of that list are scenes of the
+25-demonstration training set; 100000+ are the evaluation's. ``--stores`` adds, per episode
 store, the angular-velocity norms of its actions (percentiles) and the first yaw rate of its first
-``--num-demos`` episodes (what a policy trained on them sees at a scene's start).
+``--num-demos`` episodes (what a policy trained on them sees at a scene's start). The expert is
+the current :class:`~equibot.experts.robomimic.SquareExpert`, whatever demonstrator a policy was
+trained on.
 
     MUJOCO_GL=egl python experiments/robomimic/square_grasp_check.py \\
-        --policy expert runs/exp_robomimic_v2/square/equibot_n25_s0/checkpoints/step_0012000 \\
-        runs/exp_robomimic_v2/square/dp_n25_s0/checkpoints/step_0020000 \\
-        --seeds 0 1 2 3 4 100000 100001 100002 100003 100004 100005 \\
-        --stores runs/exp_robomimic_v2/square_demos.zarr runs/exp_robomimic_v2/can_demos.zarr \
+        --policy expert runs/exp_robomimic_v2/square/equibot_n25_s0/checkpoints/step_0008000 \\
+        --seeds 0 2 3 4 5 100000 100001 100002 100003 100004 100005 \\
+        --stores runs/exp_robomimic_v2/square_demos.zarr \\
         --out experiments/robomimic/square_grasp_check.json
 """
 
@@ -67,10 +70,11 @@ class _PolicyActor:
     is drawn from the episode's stream (``select_action`` takes only a generator), so a seed's
     episode here is the one ``equibot eval`` runs for that seed."""
 
-    def __init__(self, policy, seed: int, obs: dict):
+    def __init__(self, policy, seed: int, obs: dict, action_horizon: int | None = None):
         from equibot.evaluation.rollout import episode_streams, subsample_cloud
 
         self.policy, self.cfg, self._sub = policy, policy.config, subsample_cloud
+        self.action_horizon = action_horizon or self.cfg.action_horizon
         self.rng, self.gen = episode_streams(0, seed)
         frame = (subsample_cloud(obs["pc"], self.cfg.num_points, self.rng), obs["state"].copy())
         self.hist = deque([frame] * self.cfg.obs_horizon, maxlen=self.cfg.obs_horizon)
@@ -90,11 +94,11 @@ class _PolicyActor:
             noise = torch.randn((1, self.cfg.pred_horizon, self.cfg.action_layout.size), generator=self.gen)
             with torch.no_grad():
                 pred = self.policy.predict_action_chunk(self.window(), initial_noise=noise)[0]
-            self.queue.extend(pred.double().numpy()[: self.cfg.action_horizon])
+            self.queue.extend(pred.double().numpy()[: self.action_horizon])
         return self.queue.pop(0)
 
 
-def check_episode(policy, seed: int, samples: int) -> dict:
+def check_episode(policy, seed: int, samples: int, action_horizon: int | None = None) -> dict:
     from equibot.envs.robomimic import RobomimicEnv
     from equibot.experts.robomimic import SquareExpert
 
@@ -107,7 +111,7 @@ def check_episode(policy, seed: int, samples: int) -> dict:
             expert = SquareExpert(env, seed=seed + 1)  # fresh: act() above advanced its state
             act, observe = (lambda: expert.act(obs)), (lambda o: None)
         else:
-            actor = _PolicyActor(policy, seed, obs)
+            actor = _PolicyActor(policy, seed, obs, action_horizon)
             with torch.no_grad():
                 gens = [torch.Generator().manual_seed(k) for k in range(samples)]
                 res["policy_first_wz_samples"] = [
@@ -175,6 +179,8 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=4, help="diffusion samples of the first chunk")
     ap.add_argument("--stores", type=Path, nargs="*", default=[], help="episode stores to summarise")
     ap.add_argument("--num-demos", type=int, default=25, help="training-set size for --stores' first-action summary")
+    ap.add_argument("--action-horizon", type=int, default=None,
+                    help="actions executed per predicted chunk (default: the policy's own, 8); 1 replans every step")
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args()
     from equibot.policies import load_policy
@@ -185,7 +191,10 @@ def main() -> None:
         print(p, json.dumps(v))
     for name in args.policy:
         policy = None if name == "expert" else load_policy(name).eval()
-        rows = [check_episode(policy, s, args.samples) for s in args.seeds]
+        if policy is not None and args.action_horizon is not None and not 1 <= args.action_horizon <= policy.config.pred_horizon:
+            raise SystemExit(f"--action-horizon must be in 1..{policy.config.pred_horizon} (the chunk length), "
+                             f"got {args.action_horizon}")
+        rows = [check_episode(policy, s, args.samples, args.action_horizon) for s in args.seeds]
         groups = {"training scenes (seeds < 100000)": [r for r in rows if r["seed"] < 100000],
                   "evaluation scenes": [r for r in rows if r["seed"] >= 100000]}
         report["policies"][name] = {"summary": {k: summarise(v) for k, v in groups.items() if v}, "episodes": rows}

@@ -4,11 +4,11 @@ Square: see :class:`SquareExpert` (same PI law, without integral wind-up; privil
 poses; fingers across the nut's handle, the nut's *centre* carried over the peg and its yaw
 aligned to 0 mod 90° before it is lowered, its xy corrected continuously while lowering).
 Measured with ``generate_episode(task="square", seed=s, num_points=512, max_steps=400)`` on 2 CPU
-cores shared with one training job (``OMP_NUM_THREADS=1``): 10/10 successes on seeds 100-109,
-122-279 steps (mean 168) per demonstration, 4.3-9.2 s (mean 6.2 s); ``equibot demos --task square
---num 110 --workers 1`` beside the same job kept 110 of 114 episodes (seeds 0-113; 96 %), 6.5 s per
-episode, 116-279 steps (median 168). (With the earlier fast rotation law, below, it was 20/20 on
-seeds 100-119 in 99-143 steps: the slower turn costs ~50 steps, the approach waits for it.) The episode
+cores shared with another long job (``OMP_NUM_THREADS=1``): 20/20 successes on seeds 100-119,
+99-143 steps (mean 117) per demonstration, 12.6 s mean (8.1-16.9 s) at the ~100 ms per step that
+the loaded machine gave then (the load average was ~4); at the ~42 ms per step measured with the
+machine less loaded (load ~1) that is ~5 s of stepping plus ~1 s to build the env. Also 40/40 on
+seeds 0-39 (a 48 x 64 render, which changes nothing in the physics; mean 120 steps). The episode
 ends on success with the nut still held (the grip site, at the handle, is far enough from the
 nut's centre for ``_check_success``). The previous version reached 4-6/10 on seeds 100-109
 in ~320 steps: it grasped the handle lengthwise (one finger inside the nut's hole, which then
@@ -267,13 +267,11 @@ class SquareExpert:
     integral overshot the handle and the peg by 2–4 cm); speed limit 1.1–1.4 m/s (the env clips each
     component to 1 m/s), 0.3–0.4 m/s within 3 cm of the peg, 0.3–0.5 m/s while the nut enters the
     peg. The angular velocity is a proportional law on the rotation to the target orientation (the
-    initial pointing-down orientation turned about world z), gain 2.5–3.5 /s, its norm clipped to
-    1.5–2.5 rad/s. The gentle law is for the learner, not the expert: with a gain of 7–9 /s clipped
-    at the OSC's 10 rad/s, the grasp turn (up to 90°) took 2–3 control steps, so a demonstration
-    carried the nut's orientation in only a couple of its ~120 actions, and policies trained on 25
-    such demonstrations learnt one scene-independent first turn and missed the handle by 25–60° of
-    yaw (``experiments/robomimic/square_grasp_check.json``). Spread over the approach, the turn is a
-    function of the yaw error seen in every observation until it vanishes. Gains,
+    initial pointing-down orientation turned about world z), clipped to the OSC's 10 rad/s (the OSC
+    realises a fraction of it, so the grasp turn spans most of the approach: over the first 25
+    demonstrations, |ω_z| > 0.3 rad/s in a median of 32 of the 44 steps before the grasp). A gentler
+    law (gain 2.5–3.5 /s, at most 1.5–2.5 rad/s) made the demonstrations ~50 % longer and did not
+    improve the policies' grasps at equal training steps (``experiments/robomimic/README.md``). Gains,
     speeds, the grasp point, heights, tolerances and waiting times are drawn per episode from the
     expert's RNG (all within the ranges measured to succeed).
 
@@ -290,8 +288,7 @@ class SquareExpert:
         r = self.rng
         self.kp = r.uniform(10.0, 14.0)
         self.ki = r.uniform(12.0, 18.0)
-        self.kr = r.uniform(2.5, 3.5)
-        self.w_max = r.uniform(1.5, 2.5)
+        self.kr = r.uniform(7.0, 9.0)
         self.v_fast = r.uniform(1.1, 1.4)
         self.v_slow = r.uniform(0.3, 0.4)
         self.v_enter = r.uniform(0.3, 0.5)
@@ -468,10 +465,7 @@ class SquareExpert:
         if n > vmax:
             v *= vmax / n
         target = _rz(psi_t - self.psi0) @ self.rot0
-        w = self.kr * _rotvec(target @ rot.T)
-        n = float(np.linalg.norm(w))
-        if n > self.w_max:
-            w *= self.w_max / n
+        w = np.clip(self.kr * _rotvec(target @ rot.T), -10.0, 10.0)
         self.ps += 1
         return np.r_[self.grip, v, w].astype(np.float64)
 
