@@ -307,6 +307,9 @@ def test_write_data_efficiency_results(tmp_path, monkeypatch):
     # one legend names every method, although the last panel (square) has EquiBot only
     (fig,) = figures
     assert [t.get_text() for t in fig.axes[-1].get_legend().get_texts()] == ["EquiBot", "DP"]
+    # and the partial panel shares the full one's x axis
+    assert [list(ax.get_xticks()) for ax in fig.axes] == [[25, 50, 100]] * 2
+    assert fig.axes[0].get_xlim() == fig.axes[1].get_xlim()
     with pytest.raises(ValueError, match="demonstration counts"):
         write_data_efficiency_results({"can": {"dp": {"few": cell(1, 2)}}}, tmp_path / "bad", title="x")
     with pytest.raises(ValueError, match="summarize"):

@@ -290,13 +290,15 @@ def write_data_efficiency_results(results: dict, out_dir: Path, title: str, note
     extra = iter(_EXTRA_COLORS * 4)
     all_methods = order_methods(dict.fromkeys(m for bm in results.values() for m in bm))
     colors = {m: METHOD_COLORS.get(m) or next(extra) for m in all_methods}
+    # every panel on the same x axis (all counts of any task), so that a partial panel lines up
+    all_counts = sorted({int(k) for bm in results.values() for row in bm.values() for k in row})
+    span = max(all_counts) - min(all_counts) or max(all_counts)
     for i, task in enumerate(tasks):
         ax = fig.add_subplot(1, len(tasks), i + 1)
         by_method = results[task]
         methods = order_methods(by_method)
-        counts = [int(k) for k in _demo_counts(by_method)]
         # methods side by side around each count (1.5 % of the range apart) so equal values stay visible
-        dodge = 0.015 * (max(counts) - min(counts) or max(counts))
+        dodge = 0.015 * span
         for j, m in enumerate(methods):
             ks = sorted(by_method[m], key=int)
             xs = [int(k) + (j - (len(methods) - 1) / 2) * dodge for k in ks]
@@ -304,7 +306,8 @@ def write_data_efficiency_results(results: dict, out_dir: Path, title: str, note
             ci = [by_method[m][k].get("success_ci95", (y / 100, y / 100)) for k, y in zip(ks, ys)]
             yerr = [[y - 100 * lo for y, (lo, _) in zip(ys, ci)], [100 * hi - y for y, (_, hi) in zip(ys, ci)]]
             ax.errorbar(xs, ys, yerr=yerr, marker="o", capsize=3, color=colors[m], label=method_display_name(m))
-        ax.set_xticks(counts)
+        ax.set_xticks(all_counts)
+        ax.set_xlim(min(all_counts) - 0.08 * span, max(all_counts) + 0.08 * span)
         ax.set_xlabel("demonstrations")
         ax.set_ylabel("success rate (%)")
         ax.set_ylim(-5, 105)
