@@ -23,9 +23,10 @@ trained on.
 
     MUJOCO_GL=egl python experiments/robomimic/square_grasp_check.py \\
         --policy expert runs/exp_robomimic_v2/square/equibot_n25_s0/checkpoints/step_0008000 \\
-        --seeds 0 2 3 4 5 100000 100001 100002 100003 100004 100005 \\
-        --stores runs/exp_robomimic_v2/square_demos.zarr \\
-        --out experiments/robomimic/square_grasp_check.json
+        --seeds 0 1 2 3 4 100000 100001 100002 100003 100004 100005 \\
+        --stores runs/exp_robomimic_v2/square_demos.zarr --out /tmp/square_grasp_check.json
+
+(the committed results and their commands: ``experiments/robomimic/README.md``, section Square).
 """
 
 from __future__ import annotations
