@@ -61,3 +61,16 @@ def test_fit_stats_scores_a_perfect_policy_one_and_a_mirrored_one_zero(tmp_path)
     assert set(good["wz_sign_agreement_by_time"]) == {0, 1, 2, 3} and good["early_close"] == 0.0
     bad = fit_stats(_Replay(w["action"], flip=True), w, samples=2)  # the control: turns the other way
     assert bad["wz_sign_agreement"] == 0.0 and bad["wz_corr"] == -1.0 and bad["early_close"] == 1.0
+
+
+def test_a_store_with_another_action_layout_is_refused(tmp_path):
+    import subprocess
+
+    from equibot.geometry import Layout
+
+    store = EpisodeStore.create(tmp_path / "p.zarr", EEF_STATE, Layout([("vel", "vector")]), N)
+    store.append_episode(pc=np.zeros((3, N, 3)), state=np.zeros((3, EEF_STATE.size)), action=np.zeros((3, 3)))
+    script = Path(__file__).resolve().parents[1] / "experiments" / "robomimic" / "square_fit_check.py"
+    r = subprocess.run([sys.executable, str(script), "--store", str(tmp_path / "p.zarr"), "--policy", "x",
+                        "--out", str(tmp_path / "o.json")], capture_output=True, text=True)
+    assert r.returncode != 0 and "robomimic layout" in r.stderr and "Traceback" not in r.stderr

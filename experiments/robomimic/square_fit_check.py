@@ -96,7 +96,13 @@ def main() -> None:
     from equibot.data.store import EpisodeStore
     from equibot.policies import load_policy
 
-    n_eps = len(EpisodeStore.open(args.store).episode_ends)
+    from equibot.layouts import EEF_VELOCITY_ACTION
+
+    store = EpisodeStore.open(args.store)
+    if store.action_layout != EEF_VELOCITY_ACTION:  # the scores index gripper, v and ω by position
+        raise SystemExit(f"{args.store} has actions laid out as {store.action_layout}; this check needs the "
+                         f"robomimic layout {EEF_VELOCITY_ACTION} (a can or square store)")
+    n_eps = len(store.episode_ends)
     if args.num_demos + args.holdout > n_eps:
         raise SystemExit(f"{args.store} has {n_eps} episodes, fewer than --num-demos {args.num_demos} + "
                          f"--holdout {args.holdout}; lower one of them")
