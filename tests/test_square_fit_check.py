@@ -73,4 +73,4 @@ def test_a_store_with_another_action_layout_is_refused(tmp_path):
     script = Path(__file__).resolve().parents[1] / "experiments" / "robomimic" / "square_fit_check.py"
     r = subprocess.run([sys.executable, str(script), "--store", str(tmp_path / "p.zarr"), "--policy", "x",
                         "--out", str(tmp_path / "o.json")], capture_output=True, text=True)
-    assert r.returncode != 0 and "robomimic layout" in r.stderr and "Traceback" not in r.stderr
+    assert r.returncode != 0 and "robomimic layouts" in r.stderr and "Traceback" not in r.stderr

@@ -40,24 +40,25 @@ TURNING = 0.3  # rad/s: a demonstration action below this |ω_z| counts as "not 
 
 
 def windows(store_path: Path, episodes: list[int], times: list[int], obs_horizon: int) -> dict[str, np.ndarray]:
-    """Observation windows ``pc`` [W, Ho, N, 3], ``state`` [W, Ho, S], the demo action [W, A] and the step [W]."""
-    from equibot.data.store import EpisodeStore
+    """Observation windows ``pc`` [W, Ho, N, 3], ``state`` [W, Ho, S], the demo action [W, A] and the step [W].
 
-    store = EpisodeStore.open(store_path)
-    data = store.load(["pc", "state", "action"])
-    ends = store.episode_ends
-    starts = np.r_[0, ends[:-1]]
-    pcs, states, actions, times_of = [], [], [], []
-    for e in episodes:
+    The training windows themselves (:class:`~equibot.data.windows.WindowDataset`, whole clouds):
+    frame 0 repeats at an episode's start; a step past an episode's end is skipped."""
+    from equibot.data.windows import WindowDataset
+
+    ds = WindowDataset(store_path, obs_horizon=obs_horizon, pred_horizon=1, num_points=None,
+                       action_padding="zero", episodes=episodes)
+    starts = ds.episode_ends - ds.episode_lengths
+    samples, times_of = [], []
+    for start, length in zip(starts, ds.episode_lengths):
         for t in times:
-            if starts[e] + t >= ends[e]:
-                continue
-            idx = [starts[e] + max(t - k, 0) for k in range(obs_horizon - 1, -1, -1)]  # oldest first
-            times_of.append(t)
-            pcs.append(data["pc"][idx])
-            states.append(data["state"][idx])
-            actions.append(data["action"][starts[e] + t])
-    return {"pc": np.stack(pcs), "state": np.stack(states), "action": np.stack(actions), "time": np.array(times_of)}
+            if t < length:
+                samples.append(ds[int(start + t)])
+                times_of.append(t)
+    out = {k: np.stack([x[k].numpy() for x in samples]) for k in ("pc", "state", "action")}
+    out["action"] = out["action"][:, 0]
+    out["time"] = np.array(times_of)
+    return out
 
 
 def fit_stats(policy, win: dict[str, np.ndarray], samples: int) -> dict:
@@ -96,13 +97,15 @@ def main() -> None:
     from equibot.data.store import EpisodeStore
     from equibot.policies import load_policy
 
-    from equibot.layouts import EEF_VELOCITY_ACTION
+    from equibot.data.store import StoreError
+    from equibot.data.windows import WindowDataset
+    from equibot.layouts import EEF_STATE, EEF_VELOCITY_ACTION
 
-    store = EpisodeStore.open(args.store)
-    if store.action_layout != EEF_VELOCITY_ACTION:  # the scores index gripper, v and ω by position
-        raise SystemExit(f"{args.store} has actions laid out as {store.action_layout}; this check needs the "
-                         f"robomimic layout {EEF_VELOCITY_ACTION} (a can or square store)")
-    n_eps = len(store.episode_ends)
+    try:  # the scores index gripper, v and ω by position: the robomimic layouts only
+        WindowDataset(args.store, obs_horizon=1, pred_horizon=1, episodes=[0]).expect_layouts(EEF_STATE, EEF_VELOCITY_ACTION)
+    except StoreError as e:
+        raise SystemExit(f"{e} (this check needs a can or square store, the robomimic layouts)") from None
+    n_eps = len(EpisodeStore.open(args.store).episode_ends)
     if args.num_demos + args.holdout > n_eps:
         raise SystemExit(f"{args.store} has {n_eps} episodes, fewer than --num-demos {args.num_demos} + "
                          f"--holdout {args.holdout}; lower one of them")
