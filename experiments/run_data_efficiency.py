@@ -16,6 +16,11 @@ Steps, each resumable (re-running the same command skips what is done and contin
    experiments: mean, std, success_rate, n, success_ci95, mean_ci95), ``results.md``,
    ``results.png`` and ``run_info.json`` (command, machine, durations, date) in ``--out``.
 
+Every evaluated run is also recorded in ``--out/runs.json`` (its evaluation episodes and cell, held-out
+error, training summary and steps), and the report takes a run that is not under ``--work`` from its
+record: the work folder (demos, checkpoints) is not committed, so a later machine that trains only the
+missing runs still reports every cell. A run found under ``--work`` always replaces its record.
+
 Robomimic tasks need the ``[robomimic]`` extra and ``MUJOCO_GL=egl`` (set here when unset).
 
 Example (the committed Can result; see experiments/robomimic/README.md)::
@@ -127,7 +132,8 @@ def summary_text(x: dict | None, steps: int) -> str:
     return text if x["steps"] >= steps else text + f", in progress (of {steps})"
 
 
-def training_markdown(runs: dict, args) -> str:
+def training_markdown(summaries: dict, args) -> str:
+    """``summaries``: ``{(task, method, n, seed): training_summary(...)}`` (None: not started)."""
     sizes = sorted(args.demos)
     lines = ["## Training (final loss: the mean of the last 10 logged losses; minutes of training, from each run's metrics)", "",
              "| Task | Method | " + " | ".join(f"{n} demos" for n in sizes) + " |", "|---|---|" + "---|" * len(sizes)]
@@ -135,10 +141,52 @@ def training_markdown(runs: dict, args) -> str:
         for m in args.methods:
             cells = []
             for n in sizes:
-                t = [training_summary(runs[(task, m, n, s)]) for s in args.seeds]
+                t = [summaries.get((task, m, n, s)) for s in args.seeds]
                 cells.append(" / ".join(summary_text(x, args.steps) for x in t))
             lines.append(f"| {task} | {m} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+def save_json_atomic(path: Path, obj) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(obj, indent=1) + "\n")
+    tmp.replace(path)
+
+
+def record_key(key) -> str:
+    return "/".join(map(str, key))
+
+
+def load_records(path: Path) -> dict:
+    """``runs.json``: ``{"task/method/n/seed": record}`` of the runs evaluated so far ({} when absent)."""
+    if not path.is_file():
+        return {}
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise SystemExit(f"{path} is corrupt ({e}); restore it from git (`git checkout -- {path}`)") from e
+
+
+def run_record(run: Path, heldout: dict | None) -> dict:
+    """What the report needs of an evaluated run, so that it can be reported without its folder."""
+    from equibot.evaluation.protocol import summarize
+
+    # episodes as `equibot eval` stores them: {"seed", "score", "success", "steps", "checkpoint"}
+    episodes = json.loads((run / "eval" / "original.json").read_text())["episodes"]
+    return {"steps": json.loads((run / "train_config.json").read_text())["steps"], "cell": summarize(episodes),
+            "episodes": episodes, "heldout": heldout, "training": training_summary(run)}
+
+
+def pooled_cell(records: list[dict]) -> dict:
+    """The cell of one task x method x size from its seeds' records: their episodes pooled (as
+    :func:`equibot.evaluation.protocol.aggregate` does for run folders), or a single seed's cell."""
+    from equibot.evaluation.protocol import summarize
+
+    if len(records) == 1:
+        return records[0]["cell"]
+    if any("episodes" not in r for r in records):
+        raise SystemExit("a record without episodes cannot be pooled over seeds; re-evaluate its run")
+    return summarize([e for r in records for e in r["episodes"]])
 
 
 def main() -> None:
@@ -172,21 +220,30 @@ def main() -> None:
     durations = info["durations_s"]
     t0 = time.perf_counter()
 
+    # smallest training sets first, every method at a size before the next size: an interrupted
+    # invocation leaves comparable cells (both methods at 25 demos) rather than one method's curve
+    keys = [(task, m, n, s) for task in args.tasks for n in sorted(args.demos) for m in args.methods for s in args.seeds]
+    runs = {k: work / k[0] / f"{k[1]}_n{k[2]}_s{k[3]}" for k in keys}
+
+    # a run recorded in runs.json whose folder is not under --work was trained and evaluated elsewhere:
+    # it is reported from its record, not trained again (delete the record to train it anew)
+    records_path = out / "runs.json"
+    recorded = {k for k in keys if record_key(k) in load_records(records_path) and not runs[k].exists()}
+    todo = [k for k in keys if k not in recorded]
+    if recorded and not args.report_only:
+        print(f"{len(recorded)} run(s) reported from {records_path}, not trained here: "
+              + ", ".join(record_key(k) for k in keys if k in recorded))
+
     data = {}
     for task in args.tasks:
         data[task] = work / f"{task}_demos.zarr"
-        if args.report_only:
+        if args.report_only or not any(k[0] == task for k in todo):
             continue
         t = time.perf_counter()
         sh(EQUIBOT + ["demos", "--task", task, "--num", str(max(args.demos) + args.holdout), "--out", str(data[task]),
                       "--workers", str(args.jobs)], log)
         durations[f"demos_{task}"] = durations.get(f"demos_{task}", 0) + time.perf_counter() - t
         save_run_info(info_path, info)
-
-    # smallest training sets first, every method at a size before the next size: an interrupted
-    # invocation leaves comparable cells (both methods at 25 demos) rather than one method's curve
-    keys = [(task, m, n, s) for task in args.tasks for n in sorted(args.demos) for m in args.methods for s in args.seeds]
-    runs = {k: work / k[0] / f"{k[1]}_n{k[2]}_s{k[3]}" for k in keys}
 
     def train(key):
         task, m, n, s = key
@@ -214,27 +271,33 @@ def main() -> None:
         return key, dt_train, dt_eval
 
     with ThreadPoolExecutor(args.jobs) as pool:
-        for key, dt_train, dt_eval in pool.map(train_and_evaluate, [] if args.report_only else keys):
+        for key, dt_train, dt_eval in pool.map(train_and_evaluate, [] if args.report_only else todo):
             durations[name("train", key)] = durations.get(name("train", key), 0) + dt_train
             durations[name("eval", key)] = durations.get(name("eval", key), 0) + dt_eval
             save_run_info(info_path, info)
 
-    from equibot.evaluation.protocol import aggregate
     from equibot.evaluation.report import write_data_efficiency_results
 
     # after a full invocation every run is evaluated; --report-only may find some still training
-    evaluated = [k for k in keys if (runs[k] / "eval" / "original.json").exists()]
-    if not evaluated:
-        raise SystemExit(f"no run under {work} is evaluated yet; run without --report-only first")
+    records = load_records(records_path)
+    on_disk = [k for k in keys if (runs[k] / "eval" / "original.json").exists()]
     t = time.perf_counter()
     holdout_eps = range(max(args.demos), max(args.demos) + args.holdout)
-    heldout = {k: heldout_error(runs[k], data[k[0]], holdout_eps, args.holdout_windows) for k in evaluated} if args.holdout else {}
+    for k in on_disk:
+        held = heldout_error(runs[k], data[k[0]], holdout_eps, args.holdout_windows) if args.holdout else None
+        records[record_key(k)] = run_record(runs[k], held)
     if args.holdout:  # the reference: the best constant prediction
-        for task in {k[0] for k in evaluated}:
-            first = next(k for k in evaluated if k[0] == task)
-            heldout[(task, "mean_action")] = mean_action_error(runs[first], data[task], range(max(args.demos)),
-                                                               holdout_eps, args.holdout_windows)
+        for task in {k[0] for k in on_disk}:
+            first = next(k for k in on_disk if k[0] == task)
+            records[f"{task}/mean_action"] = {"heldout": mean_action_error(
+                runs[first], data[task], range(max(args.demos)), holdout_eps, args.holdout_windows)}
     durations["heldout_error"] = time.perf_counter() - t
+    save_json_atomic(records_path, records)
+    evaluated = [k for k in keys if record_key(k) in records]
+    if not evaluated:
+        raise SystemExit(f"no run under {work} is evaluated yet (and {records_path} records none); "
+                         "run without --report-only first")
+
     results: dict = {}
     for task in args.tasks:
         results[task] = {}
@@ -242,23 +305,29 @@ def main() -> None:
             results[task][m] = {}
             for n in sorted(args.demos):
                 if all((task, m, n, s) in evaluated for s in args.seeds):
-                    cell = aggregate({m: [runs[(task, m, n, s)] for s in args.seeds]}, ["original"])[m]["original"]
-                    results[task][m][str(n)] = cell
+                    results[task][m][str(n)] = pooled_cell([records[record_key((task, m, n, s))] for s in args.seeds])
     results = {t: {m: row for m, row in bm.items() if row} for t, bm in results.items()}
     results = {t: bm for t, bm in results.items() if bm}
-    steps = {task: sorted({json.loads((runs[k] / "train_config.json").read_text())["steps"] for k in evaluated if k[0] == task})
-             for task in args.tasks}
+    steps = {task: sorted({records[record_key(k)]["steps"] for k in evaluated if k[0] == task}) for task in args.tasks}
     steps_text = "; ".join(f"{task} {'/'.join(map(str, st))} steps" for task, st in steps.items() if st)
     title = f"Data efficiency, Original setup: {steps_text}, seeds {args.seeds}, {args.episodes} episodes per run"
     if len(evaluated) < len(keys):
         title += f" (partial: {len(evaluated)} of {len(keys)} runs evaluated)"
-    notes = (heldout_markdown(heldout, args) + "\n" if heldout else "") + training_markdown(runs, args)
+    heldout = {k: records[record_key(k)]["heldout"] for k in evaluated if records[record_key(k)].get("heldout")}
+    heldout.update({(task, "mean_action"): records[f"{task}/mean_action"]["heldout"]
+                    for task in args.tasks if f"{task}/mean_action" in records})
+    # training numbers: a run folder's metrics (also for runs still training), else its record
+    summaries = {k: training_summary(runs[k]) for k in keys}
+    summaries.update({k: records[record_key(k)]["training"] for k in evaluated if k not in on_disk})
+    notes = (heldout_markdown(heldout, args) + "\n" if heldout else "") + training_markdown(summaries, args)
     if heldout:
-        (out / "heldout_action_error.json").write_text(json.dumps(
-            {"/".join(f"{x}" for x in k): v for k, v in heldout.items()}, indent=1) + "\n")
+        save_json_atomic(out / "heldout_action_error.json", {"/".join(f"{x}" for x in k): v for k, v in heldout.items()})
     md = write_data_efficiency_results(results, out, title, notes=notes)
     durations["total_this_invocation"] = time.perf_counter() - t0
-    info["training_s_from_metrics"] = {"/".join(map(str, k)): training_seconds(run) for k, run in runs.items()}
+    # keep the numbers of runs that are reported from their records
+    info["training_s_from_metrics"] = {**info.get("training_s_from_metrics", {}),
+                                       **{record_key(k): training_seconds(run) for k, run in runs.items()
+                                          if training_seconds(run) is not None}}
     save_run_info(info_path, info)
     print(md)
     print(json.dumps({k: round(v) for k, v in durations.items()}, indent=1))

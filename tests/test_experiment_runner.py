@@ -59,6 +59,21 @@ def test_data_efficiency_report_only_leaves_unevaluated_cells_empty(tmp_path):
     md = (out / "results.md").read_text()
     assert "partial: 3 of 4 runs evaluated" in md
     assert "(60 steps, 1 min), in progress (of 100)" in md
+    # the evaluated runs are recorded in the committed output: without their folders (another
+    # machine, a fresh work folder) the report keeps their cells and training numbers
+    records = json.loads((out / "runs.json").read_text())
+    assert set(records) == {"can/equibot/25/0", "can/equibot/50/0", "can/dp/25/0"}
+    assert records["can/equibot/25/0"]["steps"] == 100 and len(records["can/equibot/25/0"]["episodes"]) == 4
+    import shutil
+    shutil.rmtree(work / "can" / "equibot_n25_s0")
+    (out / "results.json").unlink()
+    proc = subprocess.run([sys.executable, str(script), "--tasks", "can", "--work", str(work), "--out", str(out),
+                           "--demos", "25", "50", "--steps", "100", "--episodes", "4", "--holdout", "0", "--report-only"],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    again = json.loads((out / "results.json").read_text())
+    assert again == results
+    assert "0.500 (100 steps, 2 min)" in (out / "results.md").read_text()
     # nothing evaluated: a clear message rather than an empty report
     proc = subprocess.run([sys.executable, str(script), "--tasks", "can", "--work", str(tmp_path / "empty"), "--out",
                            str(tmp_path / "out2"), "--demos", "25", "--steps", "100", "--holdout", "0", "--report-only"],
