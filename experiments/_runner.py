@@ -34,11 +34,12 @@ def forward_stop_signals() -> None:
     signal.signal(signal.SIGTERM, forward)
 
 
-def sh(cmd: list[str], log: Path) -> None:
-    """Run ``cmd`` on one thread (several run side by side), appending its output to ``log``."""
+def sh(cmd: list[str], log: Path, threads: int = 1) -> None:
+    """Run ``cmd`` on ``threads`` threads (one by default: several steps run side by side, one per
+    core), appending its output to ``log``."""
     if _stop_signal:
         raise SystemExit(f"stopped before: {' '.join(cmd)} (re-run the same command to resume)")
-    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
     with open(log, "a") as f:
         f.write(f"$ {' '.join(cmd)}\n")
         f.flush()

@@ -204,6 +204,9 @@ def main() -> None:
     ap.add_argument("--holdout", type=int, default=10, help="extra demonstrations kept out of training")
     ap.add_argument("--holdout-windows", type=int, default=256, help="held-out windows scored per run")
     ap.add_argument("--jobs", type=int, default=2, help="demo/training/evaluation processes at a time")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="threads per training/evaluation process (with fewer runs left than cores, e.g. the last "
+                         "long run, --jobs 1 --threads 2 uses both cores; a resumed run continues the same schedule)")
     ap.add_argument("--report-only", action="store_true",
                     help="only pool the evaluated runs into the report, leaving the others' cells empty "
                          "(a partial report while training continues; each task keeps the steps it was trained with)")
@@ -250,7 +253,7 @@ def main() -> None:
         t = time.perf_counter()
         cmd = ["train", "--task", task, "--method", m, "--data", str(data[task]), "--run", str(runs[key]),
                "--num-demos", str(n), "--seed", str(s), "--steps", str(args.steps), "--resume", *train_overrides(args, m)]
-        sh(EQUIBOT + cmd, log)
+        sh(EQUIBOT + cmd, log, args.threads)
         return key, time.perf_counter() - t
 
     def evaluate(key):
@@ -258,7 +261,7 @@ def main() -> None:
         t = time.perf_counter()
         if not (run / "eval" / "original.json").exists():
             sh(EQUIBOT + ["eval", "--run", str(run), "--setups", "original", "--episodes", str(args.episodes),
-                          "--checkpoints", str(args.checkpoints), "--workers", "1", "--videos", "1"], log)
+                          "--checkpoints", str(args.checkpoints), "--workers", "1", "--videos", "1"], log, args.threads)
         return key, time.perf_counter() - t
 
     def name(kind, key):

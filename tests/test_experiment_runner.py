@@ -79,3 +79,15 @@ def test_data_efficiency_report_only_leaves_unevaluated_cells_empty(tmp_path):
                            str(tmp_path / "out2"), "--demos", "25", "--steps", "100", "--holdout", "0", "--report-only"],
                           capture_output=True, text=True)
     assert proc.returncode != 0 and "no run under" in proc.stderr
+
+
+def test_sh_sets_the_threads_of_the_step(tmp_path):
+    from _runner import sh
+
+    log = tmp_path / "log.txt"
+    show = [sys.executable, "-c", "import os; print('threads', os.environ['OMP_NUM_THREADS'], os.environ['MKL_NUM_THREADS'])"]
+    sh(show, log)
+    sh(show, log, threads=2)
+    assert [x for x in log.read_text().splitlines() if x.startswith("threads")] == ["threads 1 1", "threads 2 2"]
+    with pytest.raises(SystemExit, match="command failed"):
+        sh([sys.executable, "-c", "raise SystemExit(3)"], log)
