@@ -148,9 +148,9 @@ def training_markdown(summaries: dict, args) -> str:
 
 
 def save_json_atomic(path: Path, obj) -> None:
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(obj, indent=1) + "\n")
-    tmp.replace(path)
+    from equibot.io import atomic_write_text
+
+    atomic_write_text(path, json.dumps(obj, indent=1) + "\n")
 
 
 def record_key(key) -> str:
