@@ -4,7 +4,8 @@ Steps, each resumable (re-running the same command skips what is done and contin
 
 1. scripted demonstrations (``equibot demos``);
 2. training, one run per method x seed (``equibot train``), ``--jobs`` runs at a time, one thread each;
-3. evaluation of every run on every setup with the same fixed episode seeds (``equibot eval``);
+3. evaluation of every run on every setup with the same fixed episode seeds (``equibot eval``), each
+   run as soon as its training is done;
 4. the report: ``results.json``, ``results.md`` and ``results.png`` in the output directory, plus
    ``run_info.json`` with the command, machine, durations and date.
 
@@ -82,12 +83,19 @@ def main() -> None:
                       "--checkpoints", str(args.checkpoints), "--workers", "1", "--videos", "2"], log)
         return key, time.perf_counter() - t
 
+    def train_then_evaluate(key):
+        # A run is evaluated as soon as it is trained, so a core that finished its (short) DP runs
+        # evaluates them while EquiBot's longer run still trains on the other.
+        _, dt_train = train(key)
+        _, dt_eval = evaluate(key)
+        return key, dt_train, dt_eval
+
     with ThreadPoolExecutor(args.jobs) as pool:
-        for key, dt in pool.map(train, runs):
-            durations[f"train_{key[0]}_s{key[1]}"] = durations.get(f"train_{key[0]}_s{key[1]}", 0) + dt
-        save_run_info(info_path, info)
-        for key, dt in pool.map(evaluate, runs):
-            durations[f"eval_{key[0]}_s{key[1]}"] = durations.get(f"eval_{key[0]}_s{key[1]}", 0) + dt
+        for key, dt_train, dt_eval in pool.map(train_then_evaluate, runs):
+            name = f"{key[0]}_s{key[1]}"
+            durations[f"train_{name}"] = durations.get(f"train_{name}", 0) + dt_train
+            durations[f"eval_{name}"] = durations.get(f"eval_{name}", 0) + dt_eval
+            save_run_info(info_path, info)
     info["training_s_from_metrics"] = {f"{m}_s{s}": training_seconds(run) for (m, s), run in runs.items()}
     sh(exe + ["report", "--runs", *map(str, runs.values()), "--out", str(out), "--setups", *args.setups,
               "--title", f"{args.task}: {args.demos} demos, {args.steps} steps, seeds {args.seeds}, {args.episodes} episodes/setup"], log)

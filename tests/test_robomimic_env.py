@@ -259,3 +259,44 @@ def test_one_pass_depth_and_segmentation_equal_the_renderers_two_passes(square_e
     np.testing.assert_array_equal(depth, depth2)
     np.testing.assert_array_equal(seg, seg2)
     assert np.ptp(depth) > 0.1 and len(np.unique(seg[..., 0])) > 5  # a real scene, not a blank image
+
+
+_WORKERS_AFTER_RENDERING = r"""
+import dataclasses, sys
+import torch
+from types import SimpleNamespace
+from equibot.envs.robomimic import RobomimicEnv
+from equibot.evaluation.rollout import evaluate
+from equibot.tasks import get_task
+
+class StandStill:
+    config = SimpleNamespace(obs_horizon=2, pred_horizon=4, action_horizon=2, num_points=64)
+    def predict_action_chunk(self, obs, initial_noise=None):
+        return torch.zeros(obs["pc"].shape[0], 4, 7)
+
+if __name__ == "__main__":  # the workers are spawned: they import this file as a module
+    env = RobomimicEnv("can")
+    env.reset(seed=0)  # renders in this process: the GL library now runs threads here
+    task = dataclasses.replace(get_task("can"), max_episode_steps=3)
+    res = evaluate(StandStill(), task, "original", [0, 1], num_workers=2, progress=False)
+    assert [r["steps"] for r in res] == [3, 3], res
+    print("ok")
+"""
+
+
+def test_evaluation_workers_start_after_the_parent_rendered(tmp_path):
+    """Episode workers must not be forked from a process that has rendered: a forked worker
+    inherits the software rasteriser's state without its threads and waits forever on its first
+    frame. Run in a subprocess so that a regression fails on the timeout instead of hanging."""
+    import os
+    import subprocess
+    import sys
+
+    script = tmp_path / "workers.py"
+    script.write_text(_WORKERS_AFTER_RENDERING)
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    try:
+        proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=240, env=env)
+    except subprocess.TimeoutExpired:
+        pytest.fail("evaluation with 2 workers hung after the parent process had rendered (forked workers?)")
+    assert proc.returncode == 0 and proc.stdout.strip().endswith("ok"), proc.stderr[-2000:]

@@ -4,8 +4,9 @@ Protocol of :func:`evaluate` (one call = one policy × one OOD setup × a list o
 
 * Episode ``i`` is ``env = task.make_env(scene=setup)`` reset with ``env.reset(seed=seeds[i])``, so
   equal seeds give equal scenes (initial state *and* scene transform) for every method and run.
-* Environments live in worker processes (:class:`gymnasium.vector.AsyncVectorEnv`; a
-  :class:`~gymnasium.vector.SyncVectorEnv` in the main process when ``num_workers <= 1``). The
+* Environments live in worker processes (:class:`gymnasium.vector.AsyncVectorEnv`, started with
+  ``spawn``; a :class:`~gymnasium.vector.SyncVectorEnv` in the main process when
+  ``num_workers <= 1``). The
   episodes are processed in chunks of at most ``chunk_size`` (50) environments; within a chunk the
   environments are split evenly over ``num_workers`` worker processes, each worker stepping its
   share (a small group of environments, :class:`_EnvGroup`) sequentially. Autoreset is disabled:
@@ -297,7 +298,9 @@ def evaluate(
         task: the task (``make_env``, ``score_key``, ``max_episode_steps``).
         setup: the OOD setup name passed as ``scene`` (e.g. ``"original"``, ``"RSP"``).
         seeds: one episode per seed (``env.reset(seed=seed)``).
-        num_workers: environment worker processes (``<= 1``: all environments in this process).
+        num_workers: environment worker processes (``<= 1``: all environments in this process). They
+            are spawned, so a script that calls this with ``num_workers > 1`` needs the usual
+            ``if __name__ == "__main__":`` guard around its top-level code.
         video_dir / num_videos: GIFs of the first ``num_videos`` seeds are written to ``video_dir``.
         sample_seed: seeds the per-episode random streams (point subsampling, diffusion noise).
         paired_noise: rotate each episode's diffusion noise with its scene (see the module
@@ -390,7 +393,10 @@ def _run_chunk(
     if workers == 1:
         vec = gym.vector.SyncVectorEnv(fns, autoreset_mode=mode)
     else:
-        vec = gym.vector.AsyncVectorEnv(fns, shared_memory=True, autoreset_mode=mode)
+        # Spawned, not forked: a forked worker inherits the state of libraries that run threads of
+        # their own but not the threads (Mesa's software rasteriser, behind MuJoCo's EGL/OSMesa
+        # rendering, then waits forever on its first frame; OpenMP can do the same).
+        vec = gym.vector.AsyncVectorEnv(fns, shared_memory=True, autoreset_mode=mode, context="spawn")
     try:
         # slot s = g * k + j  <->  episode index s (slots >= n are padding)
         obs, info = vec.reset()
