@@ -8,7 +8,7 @@ r"""Reference numbers behind experiments/mobile/README.md, from the evaluated ru
   over episodes with the same seed.
 
     python experiments/mobile/analysis.py --work runs/exp_mobile --out experiments/mobile/analysis.json \
-        [--dir close=runs/exp_mobile/close_lr1e-3]
+        [--dir close=runs/exp_mobile/close_lr1e-3] [--tasks close --episodes 10 --setups original RSP]
 """
 
 from __future__ import annotations
@@ -37,6 +37,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("experiments/mobile/analysis.json"))
     ap.add_argument("--tasks", nargs="+", default=["fold", "cover", "close"])
     ap.add_argument("--episodes", type=int, default=2, help="the evaluation's episodes per setup")
+    ap.add_argument("--setups", nargs="+", default=list(SETUPS), choices=SETUPS, help="the evaluation's setups")
     args = ap.parse_args()
     out = json.loads(args.out.read_text()) if args.out.exists() else {}  # resumable: finished cells are kept
     seeds = list(range(100_000, 100_000 + args.episodes))
@@ -55,7 +56,7 @@ def main() -> None:
         config = load_policy(list_checkpoints(runs[0])[-1]).config
         still = ConstantActionPolicy(config, np.zeros(config.action_layout.size, dtype=np.float32))
         ref = out.setdefault("do_nothing", {}).setdefault(task_name, {})
-        for setup in SETUPS:
+        for setup in args.setups:
             if setup in ref and ref[setup]["n"] == len(seeds):
                 continue
             eps = evaluate(still, task, setup, seeds, num_workers=1, desc=f"{task_name} do-nothing {setup}")
@@ -65,7 +66,7 @@ def main() -> None:
         out.setdefault("episode_difference_vs_original", {})[task_name] = {}  # recomputed from these runs
         for run in runs:
             base = {e["seed"]: e["score"] for e in json.loads((run / "eval" / "original.json").read_text())["episodes"]}
-            for setup in SETUPS[1:]:
+            for setup in [st for st in args.setups if st != "original"]:
                 path = run / "eval" / f"{setup}.json"
                 if path.exists():
                     eps = json.loads(path.read_text())["episodes"]
