@@ -1,0 +1,68 @@
+r"""Open loop: are a policy's predicted actions as large as its demonstrations'?
+
+For windows of the training demonstrations (from the episode store, no simulator), sample each
+policy's action chunk and compare, per geometric field of the action layout, the mean norm of its
+executed actions with the demonstrator's on the same windows (padding past an episode's end
+excluded). A policy that fits its data but moves too little shows a ratio well below 1.
+Printed per field: [predicted, demonstrated] mean norm.
+
+    python experiments/mobile/action_magnitude.py --store runs/exp_mobile_v2/close/close_demos.zarr \
+        --policy runs/exp_mobile_v2/close/{equibot,dp,dp_aug}_s0/checkpoints/step_0002500 \
+        --out experiments/mobile/close_v2/action_magnitude.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from equibot.data.windows import WindowDataset
+from equibot.io import atomic_write_text
+from equibot.policies import load_policy
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--store", type=Path, required=True)
+    ap.add_argument("--policy", type=Path, nargs="+", required=True, help="checkpoint directories")
+    ap.add_argument("--episodes", type=int, default=10, help="the store's first N episodes")
+    ap.add_argument("--windows", type=int, default=128)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", type=Path, required=True)
+    args = ap.parse_args()
+    out = {"command": "python " + " ".join(sys.argv), "policies": {}}
+    for ckpt in args.policy:
+        policy = load_policy(ckpt).eval()
+        cfg = policy.config
+        ds = WindowDataset(args.store, cfg.obs_horizon, cfg.pred_horizon, num_points=cfg.num_points,
+                           episodes=list(range(args.episodes)), seed=args.seed)
+        picks = np.sort(np.random.default_rng(args.seed).choice(len(ds), size=min(args.windows, len(ds)), replace=False))
+        samples = [ds[int(i)] for i in picks]
+        obs = {k: torch.stack([s[k] for s in samples]) for k in ("pc", "state")}
+        ha = int(cfg.action_horizon)
+        target = torch.stack([s["action"] for s in samples])[:, :ha].double().numpy()
+        with torch.no_grad():
+            pred = policy.predict_action_chunk(obs, generator=torch.Generator().manual_seed(args.seed))[:, :ha].double().numpy()
+        valid = np.stack([~ds.window_indices(int(i))[2][:ha] for i in picks])
+        fields = {}
+        for f in cfg.action_layout.fields:
+            if f.kind == "scalar":
+                continue
+            sl = cfg.action_layout.slices[f.name]
+            p, t = np.linalg.norm(pred[..., sl], axis=-1)[valid], np.linalg.norm(target[..., sl], axis=-1)[valid]
+            # a field the demonstrator never uses (e.g. Box Closing's angular velocity) has no ratio
+            ratio = float(p.mean() / t.mean()) if t.mean() > 1e-9 else None
+            fields[f.name] = {"predicted_mean_norm": float(p.mean()), "demonstrated_mean_norm": float(t.mean()), "ratio": ratio}
+        out["policies"][str(ckpt)] = fields
+        print(ckpt, json.dumps({k: [round(v["predicted_mean_norm"], 4), round(v["demonstrated_mean_norm"], 4)] for k, v in fields.items()}))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(args.out, json.dumps(out, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
