@@ -65,6 +65,15 @@ def add_training_options(ap) -> None:
                     help="save each run's training state every N steps, so a killed run loses at most N steps")
 
 
+def add_threads_option(ap) -> None:
+    """``--threads``: threads per training/evaluation process."""
+    ap.add_argument("--threads", type=int, default=1,
+                    help="threads per training/evaluation process (with fewer runs left than cores, e.g. the last "
+                         "long run, --jobs 1 --threads 2 uses both cores; a resumed run continues the same schedule). "
+                         "Run nothing beside a multi-threaded process: on a machine with as many threads as cores, "
+                         "one more busy process slows its steps many times over")
+
+
 def train_overrides(args, method: str) -> list[str]:
     """``equibot train`` options for ``method`` from the options of :func:`add_training_options` (none: the task's)."""
     out = []

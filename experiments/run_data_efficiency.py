@@ -40,7 +40,8 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from _runner import (
-    EQUIBOT, add_training_options, forward_stop_signals, load_run_info, save_run_info, sh, train_overrides, training_seconds,
+    EQUIBOT, add_threads_option, add_training_options, forward_stop_signals, load_run_info, save_run_info, sh, train_overrides,
+    training_seconds,
 )
 
 
@@ -204,9 +205,7 @@ def main() -> None:
     ap.add_argument("--holdout", type=int, default=10, help="extra demonstrations kept out of training")
     ap.add_argument("--holdout-windows", type=int, default=256, help="held-out windows scored per run")
     ap.add_argument("--jobs", type=int, default=2, help="demo/training/evaluation processes at a time")
-    ap.add_argument("--threads", type=int, default=1,
-                    help="threads per training/evaluation process (with fewer runs left than cores, e.g. the last "
-                         "long run, --jobs 1 --threads 2 uses both cores; a resumed run continues the same schedule)")
+    add_threads_option(ap)
     ap.add_argument("--report-only", action="store_true",
                     help="only pool the evaluated runs into the report, leaving the others' cells empty "
                          "(a partial report while training continues; each task keeps the steps it was trained with)")

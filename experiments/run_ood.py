@@ -3,7 +3,8 @@ r"""Reproduce the paper's OOD comparison (Fig. 4) for one task on this machine.
 Steps, each resumable (re-running the same command skips what is done and continues the rest):
 
 1. scripted demonstrations (``equibot demos``);
-2. training, one run per method x seed (``equibot train``), ``--jobs`` runs at a time, one thread each;
+2. training, one run per method x seed (``equibot train``), ``--jobs`` runs at a time, ``--threads``
+   threads each (default one);
 3. evaluation of every run on every setup with the same fixed episode seeds (``equibot eval``), each
    run as soon as its training is done;
 4. the report: ``results.json``, ``results.md`` and ``results.png`` in the output directory, plus
@@ -29,7 +30,8 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from _runner import (
-    EQUIBOT, add_training_options, forward_stop_signals, load_run_info, save_run_info, sh, train_overrides, training_seconds,
+    EQUIBOT, add_threads_option, add_training_options, forward_stop_signals, load_run_info, save_run_info, sh, train_overrides,
+    training_seconds,
 )
 
 
@@ -47,6 +49,7 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--checkpoints", type=int, default=1)
     ap.add_argument("--jobs", type=int, default=2, help="training/evaluation processes at a time")
+    add_threads_option(ap)
     args = ap.parse_args()
     forward_stop_signals()
 
@@ -71,7 +74,7 @@ def main() -> None:
         run = runs[key]
         t = time.perf_counter()
         sh(exe + ["train", "--task", args.task, "--method", m, "--data", str(data), "--run", str(run), "--seed", str(s),
-                  "--steps", str(args.steps), "--resume", *train_overrides(args, m)], log)
+                  "--steps", str(args.steps), "--resume", *train_overrides(args, m)], log, args.threads)
         return key, time.perf_counter() - t
 
     def evaluate(key):
@@ -80,7 +83,7 @@ def main() -> None:
         t = time.perf_counter()
         if todo:
             sh(exe + ["eval", "--run", str(run), "--setups", *todo, "--episodes", str(args.episodes),
-                      "--checkpoints", str(args.checkpoints), "--workers", "1", "--videos", "2"], log)
+                      "--checkpoints", str(args.checkpoints), "--workers", "1", "--videos", "2"], log, args.threads)
         return key, time.perf_counter() - t
 
     def train_then_evaluate(key):
