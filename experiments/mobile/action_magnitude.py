@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from equibot.data.windows import WindowDataset
+from equibot.diffusion import CLIP_MODES
 from equibot.io import atomic_write_text
 from equibot.policies import load_policy
 
@@ -33,12 +34,16 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=10, help="the store's first N episodes")
     ap.add_argument("--windows", type=int, default=128)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--clip-sample", choices=CLIP_MODES, default=None,
+                    help="sample with this clipping instead of the checkpoint's (does clipping shrink the actions?)")
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args()
     out = {"command": "python " + " ".join(sys.argv), "policies": {}}
     for ckpt in args.policy:
         policy = load_policy(ckpt).eval()
         cfg = policy.config
+        if args.clip_sample is not None:
+            cfg.clip_sample = args.clip_sample  # read at every sampling call
         ds = WindowDataset(args.store, cfg.obs_horizon, cfg.pred_horizon, num_points=cfg.num_points,
                            episodes=list(range(args.episodes)), seed=args.seed)
         picks = np.sort(np.random.default_rng(args.seed).choice(len(ds), size=min(args.windows, len(ds)), replace=False))
