@@ -49,6 +49,7 @@ def heldout_error(run: Path, data: Path, episodes, num_windows: int) -> dict:
     """The run's held-out action error (newest checkpoint), cached in ``run/eval/heldout.json``."""
     from equibot.evaluation.offline import heldout_action_error
     from equibot.evaluation.protocol import list_checkpoints
+    from equibot.io import atomic_write_text
     from equibot.policies import load_policy
 
     cache = run / "eval" / "heldout.json"
@@ -60,9 +61,7 @@ def heldout_error(run: Path, data: Path, episodes, num_windows: int) -> dict:
             return stored["result"]
     res = heldout_action_error(load_policy(ckpt), data, list(episodes), num_windows=num_windows, seed=0)
     cache.parent.mkdir(parents=True, exist_ok=True)
-    tmp = cache.with_suffix(".tmp")
-    tmp.write_text(json.dumps({"key": key, "result": res}, indent=1))
-    tmp.replace(cache)
+    atomic_write_text(cache, json.dumps({"key": key, "result": res}, indent=1))
     return res
 
 

@@ -262,7 +262,7 @@ def test_one_pass_depth_and_segmentation_equal_the_renderers_two_passes(square_e
 
 
 _WORKERS_AFTER_RENDERING = r"""
-import dataclasses, sys
+import dataclasses
 import torch
 from types import SimpleNamespace
 from equibot.envs.robomimic import RobomimicEnv

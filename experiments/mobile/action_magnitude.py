@@ -19,10 +19,9 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import torch
 
-from equibot.data.windows import WindowDataset
 from equibot.diffusion import CLIP_MODES
+from equibot.evaluation.offline import executed_actions
 from equibot.io import atomic_write_text
 from equibot.policies import load_policy
 
@@ -40,20 +39,11 @@ def main() -> None:
     args = ap.parse_args()
     out = {"command": "python " + " ".join(sys.argv), "policies": {}}
     for ckpt in args.policy:
-        policy = load_policy(ckpt).eval()
+        policy = load_policy(ckpt)
         cfg = policy.config
         if args.clip_sample is not None:
             cfg.clip_sample = args.clip_sample  # read at every sampling call
-        ds = WindowDataset(args.store, cfg.obs_horizon, cfg.pred_horizon, num_points=cfg.num_points,
-                           episodes=list(range(args.episodes)), seed=args.seed)
-        picks = np.sort(np.random.default_rng(args.seed).choice(len(ds), size=min(args.windows, len(ds)), replace=False))
-        samples = [ds[int(i)] for i in picks]
-        obs = {k: torch.stack([s[k] for s in samples]) for k in ("pc", "state")}
-        ha = int(cfg.action_horizon)
-        target = torch.stack([s["action"] for s in samples])[:, :ha].double().numpy()
-        with torch.no_grad():
-            pred = policy.predict_action_chunk(obs, generator=torch.Generator().manual_seed(args.seed))[:, :ha].double().numpy()
-        valid = np.stack([~ds.window_indices(int(i))[2][:ha] for i in picks])
+        pred, target, valid = executed_actions(policy, args.store, range(args.episodes), args.windows, args.seed)
         fields = {}
         for f in cfg.action_layout.fields:
             if f.kind == "scalar":

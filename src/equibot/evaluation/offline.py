@@ -24,7 +24,7 @@ import torch
 
 from ..data.windows import WindowDataset
 
-__all__ = ["heldout_action_error", "ConstantActionPolicy"]
+__all__ = ["executed_actions", "heldout_action_error", "ConstantActionPolicy"]
 
 
 class ConstantActionPolicy(torch.nn.Module):
@@ -49,6 +49,58 @@ class ConstantActionPolicy(torch.nn.Module):
 
 
 @torch.no_grad()
+def executed_actions(
+    policy,
+    data: Path,
+    episodes: Sequence[int],
+    num_windows: int = 256,
+    seed: int = 0,
+    batch_size: int = 64,
+    action_padding: str = "zero",
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The policy's executed actions next to the demonstrator's, on windows of the store.
+
+    Windows are drawn without replacement from all frames of ``episodes`` with ``seed`` (all
+    frames if fewer than ``num_windows``), the clouds' subsamples and the diffusion noise are
+    seeded too, and the policy is called on ``batch_size`` windows at a time.
+
+    Args:
+        policy: has ``config`` (``obs_horizon``, ``pred_horizon``, ``action_horizon``,
+            ``num_points``) and ``predict_action_chunk(obs, generator=...)`` returning [B, Hp, A]
+            in the world frame.
+        data: the episode store; ``episodes``: the episode indices to draw windows from.
+        action_padding: the task's end-of-episode padding (padded steps are marked invalid).
+
+    Returns:
+        ``(predicted, demonstrated, valid)``: [n, Ha, A] float64 each, and [n, Ha] bool, False for
+        steps past an episode's end.
+    """
+    cfg = policy.config
+    ds = WindowDataset(data, cfg.obs_horizon, cfg.pred_horizon, num_points=cfg.num_points,
+                       action_padding=action_padding, episodes=list(episodes), seed=seed)
+    if len(ds) == 0:
+        raise ValueError(f"no frames in episodes {list(episodes)} of {data}")
+    rng = np.random.default_rng(seed)
+    picks = np.sort(rng.choice(len(ds), size=min(num_windows, len(ds)), replace=False))
+    ha = int(cfg.action_horizon)
+    gen = torch.Generator().manual_seed(int(seed))
+    preds, targets, valids = [], [], []
+    was_training = policy.training
+    policy.eval()
+    try:
+        with torch.no_grad():
+            for start in range(0, len(picks), batch_size):
+                idx = picks[start : start + batch_size]
+                samples = [ds[int(i)] for i in idx]
+                obs = {k: torch.stack([s[k] for s in samples]) for k in ("pc", "state")}
+                targets.append(torch.stack([s["action"] for s in samples])[:, :ha].double().numpy())
+                preds.append(policy.predict_action_chunk(obs, generator=gen)[:, :ha].double().cpu().numpy())
+                valids.append(np.stack([~ds.window_indices(int(i))[2][:ha] for i in idx]))
+    finally:
+        policy.train(was_training)
+    return np.concatenate(preds), np.concatenate(targets), np.concatenate(valids)
+
+
 def heldout_action_error(
     policy,
     data: Path,
@@ -60,51 +112,21 @@ def heldout_action_error(
 ) -> dict:
     """Mean per-field error of the policy's executed actions against the demonstrations'.
 
-    Args:
-        policy: has ``config`` (``obs_horizon``, ``pred_horizon``, ``action_horizon``,
-            ``num_points``, ``action_layout``) and ``predict_action_chunk(obs, generator=...)``
-            returning [B, Hp, A] in the world frame.
-        data: the episode store; ``episodes``: the held-out episode indices.
-        num_windows: windows scored (all frames if fewer).
-        seed: picks the windows and the clouds' subsamples and seeds the diffusion noise.
-        batch_size: windows per policy call.
-        action_padding: the task's padding (padded steps are excluded either way).
+    Args: as :func:`executed_actions` (``episodes``: the held-out ones); the policy's config also
+    has ``action_layout``.
 
     Returns:
         ``{"windows": n, "fields": {name: {"mean", "std"}}}``: per field the mean and the population
         std over windows of the per-window average error.
     """
-    cfg = policy.config
-    ds = WindowDataset(data, cfg.obs_horizon, cfg.pred_horizon, num_points=cfg.num_points,
-                       action_padding=action_padding, episodes=list(episodes), seed=seed)
-    if len(ds) == 0:
-        raise ValueError(f"no frames in episodes {list(episodes)} of {data}")
-    rng = np.random.default_rng(seed)
-    picks = np.sort(rng.choice(len(ds), size=min(num_windows, len(ds)), replace=False))
-    layout = cfg.action_layout
-    ha = int(cfg.action_horizon)
-    gen = torch.Generator().manual_seed(int(seed))
-    per_field: dict[str, list[np.ndarray]] = {f.name: [] for f in layout.fields}
-    was_training = policy.training
-    policy.eval()
-    try:
-        for start in range(0, len(picks), batch_size):
-            idx = picks[start : start + batch_size]
-            samples = [ds[int(i)] for i in idx]
-            obs = {k: torch.stack([s[k] for s in samples]) for k in ("pc", "state")}
-            target = torch.stack([s["action"] for s in samples])[:, :ha].double().numpy()  # [b, Ha, A]
-            pred = policy.predict_action_chunk(obs, generator=gen)[:, :ha].double().cpu().numpy()
-            valid = np.stack([~ds.window_indices(int(i))[2][:ha] for i in idx])  # [b, Ha], False past the end
-            slices = layout.slices
-            for f in layout.fields:
-                sl = slices[f.name]
-                diff = pred[..., sl] - target[..., sl]
-                err = np.linalg.norm(diff, axis=-1) if f.kind != "scalar" else np.abs(diff).mean(-1)
-                per_field[f.name].append((err * valid).sum(1) / valid.sum(1))
-    finally:
-        policy.train(was_training)
+    pred, target, valid = executed_actions(policy, data, episodes, num_windows, seed, batch_size, action_padding)
+    layout = policy.config.action_layout
+    slices = layout.slices
     fields = {}
-    for name, chunks in per_field.items():
-        e = np.concatenate(chunks)
-        fields[name] = {"mean": float(e.mean()), "std": float(e.std())}
-    return {"windows": int(len(picks)), "fields": fields}
+    for f in layout.fields:
+        sl = slices[f.name]
+        diff = pred[..., sl] - target[..., sl]
+        err = np.linalg.norm(diff, axis=-1) if f.kind != "scalar" else np.abs(diff).mean(-1)
+        e = (err * valid).sum(1) / valid.sum(1)
+        fields[f.name] = {"mean": float(e.mean()), "std": float(e.std())}
+    return {"windows": int(len(pred)), "fields": fields}
