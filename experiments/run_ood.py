@@ -49,6 +49,9 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--checkpoints", type=int, default=1)
     ap.add_argument("--jobs", type=int, default=2, help="training/evaluation processes at a time")
+    ap.add_argument("--eval-workers", type=int, default=1,
+                    help="simulator processes per evaluation (the policy runs batched in the evaluating process "
+                         "while they wait, so --jobs 1 --threads 2 --eval-workers 2 keeps both cores busy)")
     add_threads_option(ap)
     args = ap.parse_args()
     forward_stop_signals()
@@ -83,7 +86,7 @@ def main() -> None:
         t = time.perf_counter()
         if todo:
             sh(exe + ["eval", "--run", str(run), "--setups", *todo, "--episodes", str(args.episodes),
-                      "--checkpoints", str(args.checkpoints), "--workers", "1", "--videos", "2"], log, args.threads)
+                      "--checkpoints", str(args.checkpoints), "--workers", str(args.eval_workers), "--videos", "2"], log, args.threads)
         return key, time.perf_counter() - t
 
     def train_then_evaluate(key):

@@ -38,6 +38,21 @@ def test_demos_are_resumable(demos):
         store.close()
 
 
+def test_ctrl_c_says_what_was_kept_instead_of_a_traceback(tmp_path, monkeypatch, capsys):
+    import equibot.cli as cli
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "generate_demos", interrupted)
+    monkeypatch.delenv("EQUIBOT_DEBUG", raising=False)
+    with pytest.raises(SystemExit) as exc:
+        main(["demos", "--task", "pusht", "--num", "2", "--out", str(tmp_path / "d.zarr")])
+    assert exc.value.code == 130
+    err = capsys.readouterr().err
+    assert "equibot demos: interrupted" in err and "the same command continues" in err and "Traceback" not in err
+
+
 @pytest.mark.parametrize("method", ["equibot", "dp_aug"])
 def test_train_eval_report(demos, tmp_path, method, capsys):
     run = tmp_path / method

@@ -11,6 +11,8 @@ from equibot.envs.mobile.cover import ObjectCoveringEnv, box_coverage, generate_
 from equibot.envs.ood import SceneTransform  # noqa: E402
 from equibot.experts.mobile import generate_episode as generate_mobile_episode  # noqa: E402
 
+from conftest import run_in_processes, selected  # noqa: E402
+
 LO, HI = np.zeros(3), np.array([0.10, 0.07, 0.05])
 
 
@@ -70,12 +72,21 @@ def test_reward_is_invariant_under_the_scene_transform():
     assert values[1] == pytest.approx(values[0], abs=1e-9)
 
 
+@pytest.fixture(scope="module")
+def demonstrations(request):
+    """{seed: episode} for the selected demonstrator checks, two processes at a time.
+
+    CI-sized: the sketch takes 29 steps; 36 leave 7 for the released cloth to settle (the full
+    50-step episodes succeed too, see benchmarks/results-mobile-envs.md)."""
+    seeds = selected(request, "test_object_covering_demonstrator_succeeds")
+    kwargs = [dict(env_cls=ObjectCoveringEnv, seed=s, num_points=256, horizon=36) for s in seeds]
+    return dict(zip(seeds, run_in_processes(generate_mobile_episode, kwargs)))
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", [0, 1])
-def test_object_covering_demonstrator_succeeds(seed):
-    # CI-sized: the sketch takes 29 steps; 36 leave 7 for the released cloth to settle (the full
-    # 50-step episodes succeed too, see benchmarks/results-mobile-envs.md)
-    ep = generate_mobile_episode(ObjectCoveringEnv, seed, num_points=256, horizon=36)
+def test_object_covering_demonstrator_succeeds(seed, demonstrations):
+    ep = demonstrations[seed]
     assert ep["success"], ep["score"]
     assert ep["pc"].shape == (ep["n_steps"], 256, 3) and ep["action"].shape == (ep["n_steps"], 14)
 

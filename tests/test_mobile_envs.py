@@ -17,6 +17,8 @@ from equibot.envs.mobile.fold import ClothFoldingEnv  # noqa: E402
 from equibot.envs.ood import SceneTransform, get_setup  # noqa: E402
 from equibot.experts.mobile import generate_episode  # noqa: E402
 
+from conftest import run_in_processes, selected  # noqa: E402
+
 ENVS = [BoxClosingEnv, ClothFoldingEnv, ObjectCoveringEnv]
 
 
@@ -152,17 +154,27 @@ def test_nonuniform_scale_builds_a_scaled_box():
         env.close()
 
 
+@pytest.fixture(scope="module")
+def demonstrations(request):
+    """{(env class, seed): episode} for the selected demonstrator checks below, two processes at a
+    time (a Cloth Folding demonstration is about a minute of PyBullet on one core)."""
+    cases = [(BoxClosingEnv, s) for s in selected(request, "test_box_closing_demonstrator_succeeds")]
+    cases += [(ClothFoldingEnv, s) for s in selected(request, "test_cloth_folding_demonstrator_succeeds")]
+    episodes = run_in_processes(generate_episode, [dict(env_cls=cls, seed=s, num_points=256) for cls, s in cases])
+    return dict(zip(cases, episodes))
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", [0, 1])
-def test_box_closing_demonstrator_succeeds(seed):
-    ep = generate_episode(BoxClosingEnv, seed, num_points=256)
+def test_box_closing_demonstrator_succeeds(seed, demonstrations):
+    ep = demonstrations[BoxClosingEnv, seed]
     assert ep["success"], ep["score"]
     assert ep["pc"].shape == (ep["n_steps"], 256, 3) and ep["action"].shape == (ep["n_steps"], 14)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", [0, 1])
-def test_cloth_folding_demonstrator_succeeds(seed):
-    ep = generate_episode(ClothFoldingEnv, seed, num_points=256)
+def test_cloth_folding_demonstrator_succeeds(seed, demonstrations):
+    ep = demonstrations[ClothFoldingEnv, seed]
     assert ep["success"], ep["score"]
     assert ep["state"].shape == (ep["n_steps"], 26)

@@ -7,10 +7,12 @@ pytest.importorskip("robosuite")
 
 from equibot.experts.robomimic import generate_episode  # noqa: E402
 
+from conftest import run_in_processes  # noqa: E402
+
 
 @pytest.fixture(scope="module")
 def episodes():
-    return [generate_episode(task="can", seed=s, num_points=64, max_steps=250) for s in (0, 1, 2)]
+    return run_in_processes(generate_episode, [dict(task="can", seed=s, num_points=64, max_steps=250) for s in (0, 1, 2)])
 
 
 def test_can_expert_succeeds(episodes):
@@ -34,7 +36,7 @@ def test_can_episode_dict(episodes):
 
 @pytest.fixture(scope="module")
 def square_episodes():
-    return [generate_episode(task="square", seed=s, num_points=64, max_steps=250) for s in (100, 101, 102)]
+    return run_in_processes(generate_episode, [dict(task="square", seed=s, num_points=64, max_steps=250) for s in (100, 101, 102)])
 
 
 def test_square_expert_succeeds(square_episodes):

@@ -21,6 +21,12 @@ from pathlib import Path
 
 SETUP_CHOICES = ["original", "R", "S", "S_uniform", "P", "RSP", "RSP_uniform"]
 
+# What an interrupted command has kept, printed on Ctrl-C instead of a traceback.
+INTERRUPT_HINTS = {
+    "demos": "Every finished episode is in the store; the same command continues from there.",
+    "train": "The last saved training state is kept; the same command with --resume continues from it.",
+}
+
 
 # ------------------------------------------------------------------------------------- demos
 def _demo_worker(args: tuple[str, int]) -> dict:
@@ -322,6 +328,12 @@ def main(argv: list[str] | None = None) -> None:
             raise
         print(f"equibot {args.command}: error: {e}", file=sys.stderr)
         sys.exit(2)
+    except KeyboardInterrupt:
+        # `train` turns the first Ctrl-C into a clean stop itself; this is any other command, or a second Ctrl-C.
+        if os.environ.get("EQUIBOT_DEBUG"):
+            raise
+        print(f"equibot {args.command}: interrupted. {INTERRUPT_HINTS.get(args.command, '')}".rstrip(), file=sys.stderr)
+        sys.exit(130)
 
 
 if __name__ == "__main__":
