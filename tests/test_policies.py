@@ -86,6 +86,26 @@ def test_save_load_is_bit_identical(tmp_path, config_cls, policy_cls):
     assert meta["config"]["state_layout"][0]["kind"] in ("point", "direction", "vector", "scalar")
 
 
+@pytest.mark.parametrize("config_cls, policy_cls", POLICIES)
+def test_loading_with_other_sampling_settings(tmp_path, config_cls, policy_cls):
+    cfg = config_cls.preset("tiny", noise_scheduler="ddpm", num_inference_steps=10)
+    policy_cls(cfg).save_pretrained(tmp_path / "ckpt")
+    obs = _obs(_batch(cfg))
+    ddpm = load_policy(tmp_path / "ckpt").eval()
+    ddim = load_policy(tmp_path / "ckpt", noise_scheduler="ddim", num_inference_steps=3, clip_sample="none").eval()
+    assert (ddim.config.noise_scheduler, ddim.config.num_inference_steps, ddim.config.clip_sample) == ("ddim", 3, "none")
+    assert ddim.config.replace(noise_scheduler="ddpm", num_inference_steps=10, clip_sample=cfg.clip_sample).to_dict() == cfg.to_dict()
+    a = ddpm.predict_action_chunk(obs, generator=torch.Generator().manual_seed(1))
+    b = ddim.predict_action_chunk(obs, generator=torch.Generator().manual_seed(1))
+    assert a.shape == b.shape and not torch.allclose(a, b)
+    with pytest.raises(ValueError, match="cannot override the config.*sampler_steps"):
+        load_policy(tmp_path / "ckpt", sampler_steps=3)
+    with pytest.raises(ValueError, match="noise_scheduler must be one of"):
+        load_policy(tmp_path / "ckpt", noise_scheduler="euler")
+    with pytest.raises(CheckpointError, match="do not match"):  # an architecture field: the weights do not fit
+        load_policy(tmp_path / "ckpt", down_dims=(8, 16))
+
+
 def test_select_action_receding_horizon():
     cfg = EquiBotConfig.preset("tiny")
     policy = EquiBotPolicy(cfg).eval()

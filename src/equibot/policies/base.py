@@ -260,8 +260,15 @@ class DiffusionPolicyBase(nn.Module):
         return directory
 
     @classmethod
-    def from_pretrained(cls, directory: str | os.PathLike, map_location: str | torch.device = "cpu") -> "DiffusionPolicyBase":
-        """Load a policy saved by :meth:`save_pretrained` (CPU by default; no CUDA needed)."""
+    def from_pretrained(cls, directory: str | os.PathLike, map_location: str | torch.device = "cpu",
+                        **config_overrides: Any) -> "DiffusionPolicyBase":
+        """Load a policy saved by :meth:`save_pretrained` (CPU by default; no CUDA needed).
+
+        ``config_overrides`` replace saved config fields before the policy is built, for the
+        sampling settings (``noise_scheduler``, ``num_inference_steps``, ``clip_sample``, ...),
+        e.g. ``from_pretrained(d, noise_scheduler="ddpm", num_inference_steps=100)``. A field that
+        changes the architecture makes the weights not fit and gets that error.
+        """
         meta = read_checkpoint_config(directory)
         if cls.policy_type and meta["policy_type"] != cls.policy_type:
             raise CheckpointError(
@@ -273,6 +280,11 @@ class DiffusionPolicyBase(nn.Module):
             config = policy_cls.config_class.from_dict(meta["config"])
         except (TypeError, ValueError, KeyError) as e:
             raise CheckpointError(f"{directory}/{CONFIG_NAME} holds an invalid config: {e}") from e
+        if config_overrides:
+            try:
+                config = config.replace(**config_overrides)
+            except TypeError as e:
+                raise ValueError(f"cannot override the config of {directory}: {e}") from e
         policy = policy_cls(config)
         policy.set_normalization(meta["normalization"])
         state = load_safetensors(Path(directory) / WEIGHTS_NAME)
@@ -313,6 +325,7 @@ def read_checkpoint_config(directory: str | os.PathLike) -> dict[str, Any]:
     return meta
 
 
-def load_policy(directory: str | os.PathLike, map_location: str | torch.device = "cpu") -> DiffusionPolicyBase:
-    """Load any saved policy; the type is read from its ``config.json``."""
-    return DiffusionPolicyBase.from_pretrained(directory, map_location)
+def load_policy(directory: str | os.PathLike, map_location: str | torch.device = "cpu", **config_overrides: Any) -> DiffusionPolicyBase:
+    """Load any saved policy; the type is read from its ``config.json`` (overrides: see
+    :meth:`DiffusionPolicyBase.from_pretrained`)."""
+    return DiffusionPolicyBase.from_pretrained(directory, map_location, **config_overrides)
