@@ -103,6 +103,12 @@ def run_job(job: dict) -> dict:
         policy = policy.to(torch.bfloat16)
     if job["dtype"].endswith("+compile"):
         policy.compile_networks()  # compiles during the warm-up runs
+    if job["dtype"] == "fp32+fewcol":
+        if job["kind"] == "train":
+            raise ValueError("fp32+fewcol is an inference-only setting")
+        from equibot.nn import fewcol
+
+        fewcol.enable()  # batch-1 products on the few-column kernel (built before the timed runs)
     out: dict = {"params": sum(p.numel() for p in policy.parameters())}
     times = []
     if job["kind"] == "train":
@@ -186,9 +192,10 @@ def main() -> None:
     ap.add_argument("--policies", nargs="+", default=["equibot", "dp"], choices=["equibot", "dp"])
     ap.add_argument("--configs", nargs="+", default=["reference", "cpu"], choices=list(CONFIGS))
     ap.add_argument("--dtypes", nargs="+", default=["fp32", "bf16"],
-                    choices=["fp32", "bf16", "bf16-weights", "fp32+compile", "bf16+compile"],
+                    choices=["fp32", "bf16", "bf16-weights", "fp32+compile", "bf16+compile", "fp32+fewcol"],
                     help="bf16 = autocast; bf16-weights = policy cast to bfloat16 (inference kinds only); "
-                         "+compile = the networks compiled with torch.compile (compilation happens in the warm-up runs)")
+                         "+compile = the networks compiled with torch.compile (compilation happens in the warm-up runs); "
+                         "fp32+fewcol = batch-1 products on equibot.nn.fewcol's kernel (inference kinds only)")
     ap.add_argument("--kinds", nargs="+", default=["train32", "train8", "ddim8", "ddpm100"],
                     choices=["train32", "train8", "ddim8", "ddpm100"])
     ap.add_argument("--out", help="also write the markdown table to this file")
@@ -215,7 +222,7 @@ def main() -> None:
             for dtype in args.dtypes:
                 cells = {}
                 for kind in args.kinds:
-                    if dtype == "bf16-weights" and kind.startswith("train"):
+                    if dtype in ("bf16-weights", "fp32+fewcol") and kind.startswith("train"):
                         continue
                     job = {"policy": policy, "config": config, "dtype": dtype, "threads": args.threads,
                            "repeats": args.repeats, "warmup": args.warmup, "flops": dtype == "fp32" and kind in ("train32", "ddim8")}

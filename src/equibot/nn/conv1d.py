@@ -17,6 +17,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from . import fewcol
+
 
 def _tap_ranges(length: int, k: int, stride: int, pad: int) -> tuple[int, list[tuple[int, int, int]]]:
     """Output length L' and, per kernel tap j, (t_lo, t_hi, src): outputs t_lo..t_hi-1 read the
@@ -96,7 +98,11 @@ class GemmConv1d(nn.Conv1d):
         b = x.shape[0]
         cols = im2col(x[:, :, None], k, self.stride[0], self.padding[0])  # [C*k, B*L']
         weight = self.weight.reshape(out_ch, in_ch * k)
-        out = weight @ cols if self.bias is None else torch.addmm(self.bias[:, None], weight, cols)
+        if fewcol.eligible(weight, cols):
+            out = fewcol.matmul(weight, cols)
+            out = out if self.bias is None else out + self.bias[:, None]
+        else:
+            out = weight @ cols if self.bias is None else torch.addmm(self.bias[:, None], weight, cols)
         return out.view(out_ch, b, -1).transpose(0, 1)  # [B, O, L']
 
 
@@ -117,8 +123,11 @@ def conv_transpose1d(x: torch.Tensor, weight: torch.Tensor, stride: int, pad: in
     b, c, d, length = x.shape
     _, out_ch, k = weight.shape
     full = (length - 1) * stride + k
-    left = weight.reshape(c, out_ch * k).t() if weight_t is None else weight_t
-    z = left @ x.transpose(0, 1).reshape(c, b * d * length)  # [O*k, B*D*L]
+    left = weight.reshape(c, out_ch * k).t()
+    right = x.transpose(0, 1).reshape(c, b * d * length)
+    if weight_t is not None and not fewcol.eligible(left, right):
+        left = weight_t
+    z = fewcol.matmul(left, right)  # [O*k, B*D*L]
     z = z.view(out_ch, k, b, d, length)
     y = z.new_zeros(out_ch, b, d, full)
     for j in range(k):

@@ -20,6 +20,7 @@ from typing import Sequence, Union
 import torch
 from torch import nn
 
+from . import fewcol
 from .conv1d import GemmConv1d, GemmConvTranspose1d
 
 __all__ = [
@@ -260,7 +261,8 @@ class ConditionalUnet1D(nn.Module):
         k, b = len(timesteps), global_cond.shape[0]
         t = torch.as_tensor(timesteps, device=global_cond.device).to(global_cond.dtype).repeat_interleave(b)
         cond = self._cond(t, global_cond.repeat(k, 1))  # [K*B, dsed + G]
-        per_block = [blk.cond_encoder(cond) for blk in self._blocks()]
+        # cond_encoder = (Mish, Linear): the Linear reads its weights once for all K steps' rows
+        per_block = [fewcol.linear(blk.cond_encoder[1], blk.cond_encoder[0](cond)) for blk in self._blocks()]
         return [[e[i * b:(i + 1) * b] for e in per_block] for i in range(k)]
 
     def forward(

@@ -21,6 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from . import fewcol
 from .conv1d import conv_transpose1d, im2col, inference_weight_t
 
 # F.normalize's default eps: a vector shorter than this is treated as zero (direction 0).
@@ -41,14 +42,14 @@ def _channel_matmul(weight: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
         # Few columns (U-Net conditioning, short sequences): fold the batch into the columns of
         # one product W [O, I] x [I, B*M]; the [I, B*M] copy is small, the weight gradient is a
         # single GEMM, and the untransposed weight on the left streams fastest at batch 1.
-        out = (weight @ x.transpose(0, 1).reshape(c, b * m)).view(o, b, m).transpose(0, 1)
+        out = fewcol.matmul(weight, x.transpose(0, 1).reshape(c, b * m)).view(o, b, m).transpose(0, 1)
     return out.reshape(b, o, *v.shape[2:])
 
 
 def _linear_on_channels(layer: nn.Linear, s: torch.Tensor) -> torch.Tensor:
     """An ``nn.Linear`` applied to the channel axis (dim 1) of ``s`` [B, C, *rest]."""
     if s.dim() == 2:
-        return layer(s)
+        return fewcol.linear(layer, s)
     return layer(s.movedim(1, -1)).movedim(-1, 1)
 
 
@@ -553,7 +554,7 @@ class VecDownsample1d(nn.Module):
         # The weight is the left operand, untransposed: at batch 1 (inference) these products
         # stream the weights, and MKL reads a row-major left operand faster than a transposed
         # right one (about 13 % of a DDIM-8 chunk; training is unaffected).
-        out = weight.reshape(out_ch, in_ch * k) @ cols  # [O, B*3*L']
+        out = fewcol.matmul(weight.reshape(out_ch, in_ch * k), cols)  # [O, B*3*L']
         return out.view(out_ch, b, 3, length).transpose(0, 1)
 
 

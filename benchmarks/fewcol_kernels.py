@@ -1,0 +1,73 @@
+"""How fast are batch-1 products with torch and with equibot's few-column kernel? (a benchmark, not a test)
+
+At batch 1 a denoising step is products ``W [O, K] @ X [K, n]`` with few columns (n = 3·L = 12..48)
+and hundreds of MB of distinct weights, so each product is bound by reading W from memory
+(``latency_floor.py``). This script measures, on one thread, the weight traffic (GB/s) that
+``W @ X`` (torch) and :func:`equibot.nn.fewcol.matmul` (an AVX2/FMA kernel on a panel-packed copy
+of W) reach on about 200 MB of distinct weights, so that no cache helps, next to the machine's
+streaming read bandwidth. Example (what benchmarks/README.md quotes)::
+
+    python benchmarks/fewcol_kernels.py --out benchmarks/results-fewcol-kernels.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+from datetime import date
+
+from _common import median_time, publish_table
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--columns", type=int, nargs="+", default=[3, 12, 24, 48])
+    ap.add_argument("--shapes", nargs="+", default=["1024x3072", "2048x2048", "512x1536"], metavar="OxK",
+                    help="weight shapes (default: a 1024 -> 1024 kernel-3 convolution, a FiLM layer of the 1024 level, "
+                         "a 512 -> 512 convolution)")
+    ap.add_argument("--weights-mb", type=float, default=200.0, help="total size of the distinct weight matrices per shape")
+    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--out", help="also write the markdown table to this file")
+    args = ap.parse_args()
+
+    import torch
+
+    from equibot.nn import fewcol
+
+    torch.set_num_threads(1)
+    try:
+        fewcol.enable()
+    except RuntimeError as e:
+        raise SystemExit(str(e))
+
+    buf = torch.ones(2**28)  # 1 GiB
+    bandwidth = buf.numel() * 4 / median_time(buf.sum, args.repeats, warmup=1) / 1e9
+    del buf
+
+    gen = torch.Generator().manual_seed(0)
+    rows = []
+    for shape in args.shapes:
+        o, k = (int(v) for v in shape.lower().split("x"))
+        count = max(1, round(args.weights_mb * 1e6 / (o * k * 4)))
+        weights = [torch.nn.Parameter(torch.randn(o, k, generator=gen)) for _ in range(count)]
+        nbytes = count * o * k * 4
+        for n in args.columns:
+            x = torch.randn(k, n, generator=gen)
+            with torch.no_grad():
+                exact = (weights[0].double() @ x.double()).float()
+                error = float((fewcol.matmul(weights[0], x) - exact).norm() / exact.norm())
+                rates = {}
+                for name, f in (("torch", lambda w: w @ x), ("kernel", lambda w: fewcol.matmul(w, x))):
+                    rates[name] = nbytes / median_time(lambda: [f(w) for w in weights], args.repeats, warmup=1) / 1e9
+            rows.append(f"| {o} x {k} | {n} | {rates['torch']:.1f} | {rates['kernel']:.1f} | {rates['kernel'] / rates['torch']:.2f} | {error:.1e} |")
+        del weights
+    header = (f"Conditions: {platform.machine()}, torch {torch.__version__}, one thread, fp32, about {args.weights_mb:.0f} MB "
+              f"of distinct weights per shape, medians of {args.repeats} passes over them, {date.today()}.\n\n"
+              f"Streaming read bandwidth (sum over a 1 GiB buffer): {bandwidth:.1f} GB/s.\n\n"
+              "| weight O x K | columns n | torch `W @ X` (GB/s) | kernel (GB/s) | kernel / torch | kernel's error vs float64 |\n"
+              "|---|---:|---:|---:|---:|---:|")
+    publish_table(header + "\n" + "\n".join(rows), args.out, "fewcol_kernels.py")
+
+
+if __name__ == "__main__":
+    main()
