@@ -31,12 +31,15 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--buffer-gib", type=float, default=2.0, help="size of the bandwidth probe's buffer")
+    ap.add_argument("--fewcol", action="store_true",
+                    help="also measure each part with equibot.nn.fewcol's kernel (needs one thread and a C compiler)")
     ap.add_argument("--out", help="also write the markdown table to this file")
     args = ap.parse_args()
 
     import torch
 
     from equibot import DiffusionPolicy, DiffusionPolicyConfig, EquiBotConfig, EquiBotPolicy
+    from equibot.nn import fewcol
     torch.set_num_threads(args.threads)
     buf = torch.ones(int(args.buffer_gib * 2**30 / 4))
     bandwidth = buf.numel() * 4 / median_time(buf.sum, args.repeats, warmup=1)  # bytes / s
@@ -74,14 +77,19 @@ def main() -> None:
             precomputed = "film" in sampling_ctx
             if not precomputed:  # the FiLM layers run inside every step
                 step_bytes, film_bytes = step_bytes + film_bytes, 0
-            encoder_s = median_time(lambda: policy._encode(pc, state), args.repeats, warmup=1)
-            film_s = median_time(lambda: policy._prepare_sampling(ctx, timesteps), args.repeats, warmup=1) if precomputed else 0.0
-            step_s = median_time(lambda: policy._predict_noise(x, timesteps[0], sampling_ctx), args.repeats, warmup=1)
             film_flops = counted_flops(lambda: policy._prepare_sampling(ctx, timesteps)) if precomputed else 0.0
             step_flops = counted_flops(lambda: policy._predict_noise(x, timesteps[0], sampling_ctx))
-        rows.append(dict(name=name, encoder_s=encoder_s, film_s=film_s, step_s=step_s,
-                         film_bytes=film_bytes, film_flops=film_flops, film_floor=floor(film_bytes, film_flops),
-                         step_bytes=step_bytes, step_flops=step_flops, step_floor=floor(step_bytes, step_flops)))
+            for kernel in ([False, True] if args.fewcol else [False]):
+                if kernel:
+                    fewcol.enable()
+                encoder_s = median_time(lambda: policy._encode(pc, state), args.repeats, warmup=1)
+                film_s = median_time(lambda: policy._prepare_sampling(ctx, timesteps), args.repeats, warmup=1) if precomputed else 0.0
+                step_s = median_time(lambda: policy._predict_noise(x, timesteps[0], sampling_ctx), args.repeats, warmup=1)
+                fewcol.disable()
+                rows.append(dict(name=name + (" + fewcol kernel" if kernel else ""), encoder_s=encoder_s, film_s=film_s,
+                                 step_s=step_s, film_bytes=film_bytes, film_flops=film_flops,
+                                 film_floor=floor(film_bytes, film_flops), step_bytes=step_bytes, step_flops=step_flops,
+                                 step_floor=floor(step_bytes, step_flops)))
 
     lines = [
         f"Conditions: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "

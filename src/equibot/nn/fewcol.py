@@ -5,7 +5,8 @@ vector features, L = 4..16 steps; the FiLM pass has 3·K_steps), so its time is 
 from memory. torch's CPU back-ends read such products at about half of this machine's streaming
 bandwidth (``benchmarks/latency_floor.py``, ``benchmarks/fewcol_kernels.py``). This module holds a
 small AVX2/FMA kernel that streams a panel-packed copy of W: ``P [ceil(O/8), K, 8]`` (eight rows of
-W, k-major), so that each k costs one 8-row load, one broadcast of X[k, j] and one FMA per column.
+W, k-major), up to twelve columns of X per pass, so that each k costs one 8-row load, one
+broadcast of X[k, j] and one FMA per column.
 
 Use::
 
@@ -42,35 +43,47 @@ MAX_COLUMNS = 48
 # Small weights stay in cache between steps; packing them gains nothing.
 MIN_WEIGHT_ELEMS = 1 << 16
 
-_SOURCE = r"""
-#include <immintrin.h>
-#include <stdint.h>
+ROWS = 8  # rows of W per packed panel: one 8-float vector per k
+COLS = 12  # columns per pass: 12 accumulators + the weight vector + a broadcast fit AVX2's 16 registers
 
-/* Columns j0..j0+NB-1 of Y = W X for one panel p [K, 8] (rows 8b..8b+7 of W), into y [n, 8]. */
-#define PANEL(NB)                                                                              \
-  static void panel##NB(const float* p, const float* x, int64_t K, int64_t n, int64_t j0, float* y) { \
-    __m256 acc[NB];                                                                            \
-    for (int j = 0; j < NB; ++j) acc[j] = _mm256_setzero_ps();                                 \
-    for (int64_t k = 0; k < K; ++k) {                                                          \
-      const __m256 w = _mm256_loadu_ps(p + k * 8);                                             \
-      const float* xk = x + k * n + j0;                                                        \
-      for (int j = 0; j < NB; ++j) acc[j] = _mm256_fmadd_ps(w, _mm256_broadcast_ss(xk + j), acc[j]); \
-    }                                                                                          \
-    for (int j = 0; j < NB; ++j) _mm256_storeu_ps(y + (j0 + j) * 8, acc[j]);                   \
-  }
-PANEL(1) PANEL(2) PANEL(3) PANEL(4) PANEL(5) PANEL(6) PANEL(7) PANEL(8) PANEL(9) PANEL(10) PANEL(11) PANEL(12)
 
-typedef void (*panel_fn)(const float*, const float*, int64_t, int64_t, int64_t, float*);
-static const panel_fn PANELS[13] = {0, panel1, panel2, panel3, panel4, panel5, panel6,
-                                    panel7, panel8, panel9, panel10, panel11, panel12};
+def _panel_function(nb: int) -> str:
+    """C for columns j0..j0+nb-1 of Y = W X on one panel p [K, 8] (rows 8b..8b+7 of W), into
+    y [n, 8]. Per k: one load of the panel, nb broadcasts of X[k, j], nb FMAs.
 
-/* P [np, K, 8] (contiguous), X [K, n] (contiguous) -> Y [np, n, 8]. */
-void equibot_fewcol_matmul(const float* P, const float* X, float* Y, int64_t np, int64_t K, int64_t n) {
-  for (int64_t b = 0; b < np; ++b)
-    for (int64_t j0 = 0; j0 < n; j0 += 12)
-      PANELS[n - j0 < 12 ? n - j0 : 12](P + b * K * 8, X, K, n, j0, Y + b * n * 8);
-}
-"""
+    The accumulators are spelled out as named variables: with an array, gcc keeps them in memory
+    and stores all of them on every k, which makes the loop store-bound (2.5x slower here). A
+    16-row panel with 6 columns per pass (fewer loads per FMA) measured no faster at 24 columns and
+    slower at 12.
+    """
+    acc = [f"a{j}" for j in range(nb)]
+    return "\n".join([
+        f"static void panel{nb}(const float* p, const float* x, int64_t K, int64_t n, int64_t j0, float* y) {{",
+        "  " + " ".join(f"__m256 {a} = _mm256_setzero_ps();" for a in acc),
+        "  for (int64_t k = 0; k < K; ++k) {",
+        f"    const __m256 w = _mm256_loadu_ps(p + k * {ROWS});",
+        "    const float* xk = x + k * n + j0;",
+        *[f"    {a} = _mm256_fmadd_ps(w, _mm256_broadcast_ss(xk + {j}), {a});" for j, a in enumerate(acc)],
+        "  }",
+        *[f"  _mm256_storeu_ps(y + (j0 + {j}) * {ROWS}, {a});" for j, a in enumerate(acc)],
+        "}",
+    ])
+
+
+_SOURCE = "\n".join([
+    "#include <immintrin.h>",
+    "#include <stdint.h>",
+    *[_panel_function(nb) for nb in range(1, COLS + 1)],
+    "typedef void (*panel_fn)(const float*, const float*, int64_t, int64_t, int64_t, float*);",
+    f"static const panel_fn PANELS[{COLS + 1}] = {{0, " + ", ".join(f"panel{nb}" for nb in range(1, COLS + 1)) + "};",
+    f"/* P [np, K, {ROWS}] (contiguous), X [K, n] (contiguous) -> Y [np, n, {ROWS}]. */",
+    "void equibot_fewcol_matmul(const float* P, const float* X, float* Y, int64_t np, int64_t K, int64_t n) {",
+    "  for (int64_t b = 0; b < np; ++b)",
+    f"    for (int64_t j0 = 0; j0 < n; j0 += {COLS})",
+    f"      PANELS[n - j0 < {COLS} ? n - j0 : {COLS}](P + b * K * {ROWS}, X, K, n, j0, Y + b * n * {ROWS});",
+    "}",
+    "",
+])
 _CFLAGS = ["-O3", "-mavx2", "-mfma", "-shared", "-fPIC"]
 
 _state = {"enabled": False, "lib": None, "error": None}
@@ -170,11 +183,11 @@ def eligible(weight: torch.Tensor, x: torch.Tensor) -> bool:
 
 
 def _pack(weight: torch.Tensor) -> torch.Tensor:
-    """W [O, K] (any strides) -> P [ceil(O/8), K, 8], rows past O zero."""
+    """W [O, K] (any strides) -> P [ceil(O/ROWS), K, ROWS], rows past O zero."""
     o, k = weight.shape
-    padded = weight.new_zeros(-(-o // 8) * 8, k)
+    padded = weight.new_zeros(-(-o // ROWS) * ROWS, k)
     padded[:o] = weight
-    return padded.view(-1, 8, k).transpose(1, 2).contiguous()
+    return padded.view(-1, ROWS, k).transpose(1, 2).contiguous()
 
 
 def _panels(param: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
@@ -196,7 +209,7 @@ def matmul(weight: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     panels = _panels(param, weight)
     x = x.contiguous()
     k, n = x.shape
-    y = x.new_empty(panels.shape[0], n, 8)
+    y = x.new_empty(panels.shape[0], n, ROWS)
     _state["lib"](panels.data_ptr(), x.data_ptr(), y.data_ptr(), panels.shape[0], k, n)
     return y.transpose(1, 2).reshape(-1, n)[: weight.shape[0]]
 
