@@ -3,9 +3,29 @@ directory is on ``sys.path``)."""
 
 from __future__ import annotations
 
+import platform
 import statistics
 import sys
 import time
+
+
+def cpu_description() -> str:
+    """The CPU's model name and its vector extensions (e.g. ``AMD EPYC (avx2)``): the machines
+    these benchmarks run on differ between sessions, and the numbers depend on it."""
+    name, flags = platform.processor() or platform.machine(), set()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip() == "model name":
+                    name = value.strip()
+                elif key.strip() == "flags":
+                    flags = set(value.split())
+                    break
+    except OSError:
+        pass
+    extensions = [f for f in ("avx2", "avx512f", "amx_tile") if f in flags]
+    return f"{name} ({', '.join(extensions)})" if extensions else name
 
 
 def median_time(fn, repeats: int, warmup: int = 0) -> float:

@@ -15,13 +15,12 @@ from __future__ import annotations
 import argparse
 import copy
 import os
-import platform
 import statistics
 import sys
 import time
 from datetime import date
 
-from _common import publish_table
+from _common import cpu_description, publish_table
 
 
 def _fmt(times: list[float]) -> str:
@@ -103,7 +102,7 @@ def main() -> None:
         rows.append((label, _fmt(times["eager"]), _fmt(times["compiled"]), f"{ratio:.2f}"))
 
     lines = [
-        f"Conditions: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
+        f"Conditions: {cpu_description()}, {os.cpu_count()} cores, torch {torch.__version__}, "
         f"{args.threads} thread(s), fp32, {args.policy} `{args.config}` preset, random inputs, {args.pairs} interleaved "
         f"pairs after {args.warmup} warm-up runs each, {date.today()}.",
         "",

@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import os
-import platform
 import time
 from pathlib import Path
 
@@ -22,6 +21,8 @@ from equibot.envs.mobile.cover import ObjectCoveringEnv
 from equibot.envs.mobile.fold import ClothFoldingEnv
 from equibot.experts.mobile import generate_episode
 from equibot.io import atomic_write_text
+
+from _common import cpu_description
 
 TASKS = {"close": BoxClosingEnv, "cover": ObjectCoveringEnv, "fold": ClothFoldingEnv}
 
@@ -75,7 +76,7 @@ def main() -> None:
             "# Mobile bimanual environments: speed on one thread",
             "",
             f"- date: {datetime.date.today().isoformat()}",
-            f"- machine: {platform.processor() or platform.machine()}, {os.cpu_count()}-core CPU shared with other jobs, "
+            f"- machine: {cpu_description()}, {os.cpu_count()}-core CPU shared with other jobs, "
             f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}",
             f"- command: `OMP_NUM_THREADS=1 python benchmarks/bench_mobile_envs.py --steps {args.steps} --demos {args.demos}"
             f" --tasks {' '.join(args.tasks)}`",

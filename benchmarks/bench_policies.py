@@ -22,7 +22,6 @@ import argparse
 import contextlib
 import json
 import os
-import platform
 import resource
 import statistics
 import subprocess
@@ -30,7 +29,7 @@ import sys
 import time
 from datetime import date
 
-from _common import publish_table
+from _common import cpu_description, publish_table
 
 CONFIGS = {"reference": "reference", "cpu": "cpu"}
 
@@ -244,7 +243,7 @@ def main() -> None:
     import torch
 
     lines = [
-        f"Conditions: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
+        f"Conditions: {cpu_description()}, {os.cpu_count()} cores, torch {torch.__version__}, "
         f"{args.threads} thread(s), random inputs, medians (min–max) of {args.repeats} runs after {args.warmup} warm-up runs, "
         f"{date.today()}.",
         "",

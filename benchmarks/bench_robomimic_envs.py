@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import os
-import platform
 import time
 from pathlib import Path
 
@@ -26,7 +25,7 @@ from equibot.envs.robomimic import TASKS, RobomimicEnv  # noqa: E402
 from equibot.experts.robomimic import generate_episode  # noqa: E402
 from equibot.io import atomic_write_text  # noqa: E402
 
-from _common import median_time  # noqa: E402
+from _common import cpu_description, median_time  # noqa: E402
 
 
 def bench(task: str, n_steps: int, n_demos: int) -> dict:
@@ -72,7 +71,7 @@ def main() -> None:
         "# Robomimic environments: speed on one thread",
         "",
         f"- date: {datetime.date.today().isoformat()}",
-        f"- machine: {platform.processor() or platform.machine()}, {os.cpu_count()}-core CPU, "
+        f"- machine: {cpu_description()}, {os.cpu_count()}-core CPU, "
         f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}, MUJOCO_GL={os.environ.get('MUJOCO_GL')}"
         + (f"; {args.note}" if args.note else ""),
         f"- command: `MUJOCO_GL=egl OMP_NUM_THREADS=1 python benchmarks/bench_robomimic_envs.py --steps {args.steps} "

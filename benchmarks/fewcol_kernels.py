@@ -13,10 +13,9 @@ streaming read bandwidth. Example (what benchmarks/README.md quotes)::
 from __future__ import annotations
 
 import argparse
-import platform
 from datetime import date
 
-from _common import median_time, publish_table
+from _common import cpu_description, median_time, publish_table
 
 
 def main() -> None:
@@ -60,8 +59,8 @@ def main() -> None:
                 for name, f in (("torch", lambda w: w @ x), ("kernel", lambda w: fewcol.matmul(w, x))):
                     rates[name] = nbytes / median_time(lambda: [f(w) for w in weights], args.repeats, warmup=1) / 1e9
             rows.append(f"| {o} x {k} | {n} | {rates['torch']:.1f} | {rates['kernel']:.1f} | {rates['kernel'] / rates['torch']:.2f} | {error:.1e} |")
-        del weights
-    header = (f"Conditions: {platform.machine()}, torch {torch.__version__}, one thread, fp32, about {args.weights_mb:.0f} MB "
+        weights.clear()  # free this shape's matrices before the next
+    header = (f"Conditions: {cpu_description()}, torch {torch.__version__}, one thread, fp32, about {args.weights_mb:.0f} MB "
               f"of distinct weights per shape, medians of {args.repeats} passes over them, {date.today()}.\n\n"
               f"Streaming read bandwidth (sum over a 1 GiB buffer): {bandwidth:.1f} GB/s.\n\n"
               "| weight O x K | columns n | torch `W @ X` (GB/s) | kernel (GB/s) | kernel / torch | kernel's error vs float64 |\n"

@@ -20,10 +20,9 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 from datetime import date
 
-from _common import median_time, publish_table
+from _common import cpu_description, median_time, publish_table
 
 
 def main() -> None:
@@ -92,7 +91,7 @@ def main() -> None:
                                  step_floor=floor(step_bytes, step_flops)))
 
     lines = [
-        f"Conditions: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
+        f"Conditions: {cpu_description()}, {os.cpu_count()} cores, torch {torch.__version__}, "
         f"{args.threads} thread(s), fp32, batch 1, medians of {args.repeats} runs, {date.today()}.",
         "",
         f"Streaming read bandwidth: {bandwidth / 1e9:.1f} GB/s (sum over a {args.buffer_gib:g} GiB buffer); "

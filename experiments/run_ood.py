@@ -67,7 +67,9 @@ def main() -> None:
 
     t0 = time.perf_counter()
     data = work / f"{args.task}_demos.zarr"
-    sh(exe + ["demos", "--task", args.task, "--num", str(args.demos), "--out", str(data), "--workers", str(args.jobs)], log)
+    # Demonstrations use every core the run was given (jobs × threads), one process per core.
+    demo_workers = max(1, args.jobs * args.threads)
+    sh(exe + ["demos", "--task", args.task, "--num", str(args.demos), "--out", str(data), "--workers", str(demo_workers)], log)
     durations["demos"] = durations.get("demos", 0) + time.perf_counter() - t0
 
     runs = {(m, s): work / f"{m}_s{s}" for m in args.methods for s in args.seeds}

@@ -164,6 +164,24 @@ def test_hand_written_vn_backward_matches_autograd():
         assert torch.autograd.gradcheck(lambda a, b: _VNActivation.apply(a, b, act), (q, k))
 
 
+def test_vn_activation_paths_agree():
+    """The inference path (no autograd.Function), the training path and the traced formula
+    compute the same function; and where it matters, the training path records a graph."""
+    from equibot.nn.vn import _vn_activation_formula, vn_activation
+
+    for act in (F.relu, F.mish):
+        q = torch.randn(2, 4, 3, 6, dtype=torch.float64)
+        k = torch.randn(2, 4, 3, 6, dtype=torch.float64)
+        expected = _vn_activation_formula(q, k, act)
+        with torch.no_grad():
+            assert rel_err(vn_activation(q, k, act), expected) < 1e-14
+        qg = q.clone().requires_grad_()
+        out = vn_activation(qg, k, act)
+        assert out.grad_fn is not None and rel_err(out.detach(), expected) < 1e-14
+        with torch.no_grad():
+            assert vn_activation(qg, k, act).grad_fn is None
+
+
 def _point_layer_composition(y, w, w_dir, act, bias=None):
     from equibot.nn.vn import _channel_matmul, vn_activation
 

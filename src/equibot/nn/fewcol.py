@@ -45,11 +45,13 @@ MIN_WEIGHT_ELEMS = 1 << 16
 
 ROWS = 8  # rows of W per packed panel: one 8-float vector per k
 COLS = 12  # columns per pass: 12 accumulators + the weight vector + a broadcast fit AVX2's 16 registers
+K_BLOCK = 256  # k per block when n > COLS: a panel block of 8 KB stays in L1 across the column passes
 
 
 def _panel_function(nb: int) -> str:
-    """C for columns j0..j0+nb-1 of Y = W X on one panel p [K, 8] (rows 8b..8b+7 of W), into
-    y [n, 8]. Per k: one load of the panel, nb broadcasts of X[k, j], nb FMAs.
+    """C for columns j0..j0+nb-1 of Y = W X on rows k0..k1-1 of one panel p [K, 8] (rows 8b..8b+7
+    of W), into y [n, 8], adding to y's values when ``add`` is set. Per k: one load of the panel,
+    nb broadcasts of X[k, j], nb FMAs.
 
     The accumulators are spelled out as named variables: with an array, gcc keeps them in memory
     and stores all of them on every k, which makes the loop store-bound (2.5x slower here). A
@@ -58,9 +60,9 @@ def _panel_function(nb: int) -> str:
     """
     acc = [f"a{j}" for j in range(nb)]
     return "\n".join([
-        f"static void panel{nb}(const float* p, const float* x, int64_t K, int64_t n, int64_t j0, float* y) {{",
-        "  " + " ".join(f"__m256 {a} = _mm256_setzero_ps();" for a in acc),
-        "  for (int64_t k = 0; k < K; ++k) {",
+        f"static void panel{nb}(const float* p, const float* x, int64_t k0, int64_t k1, int64_t n, int64_t j0, float* y, int add) {{",
+        *[f"  __m256 {a} = add ? _mm256_loadu_ps(y + (j0 + {j}) * {ROWS}) : _mm256_setzero_ps();" for j, a in enumerate(acc)],
+        "  for (int64_t k = k0; k < k1; ++k) {",
         f"    const __m256 w = _mm256_loadu_ps(p + k * {ROWS});",
         "    const float* xk = x + k * n + j0;",
         *[f"    {a} = _mm256_fmadd_ps(w, _mm256_broadcast_ss(xk + {j}), {a});" for j, a in enumerate(acc)],
@@ -74,13 +76,18 @@ _SOURCE = "\n".join([
     "#include <immintrin.h>",
     "#include <stdint.h>",
     *[_panel_function(nb) for nb in range(1, COLS + 1)],
-    "typedef void (*panel_fn)(const float*, const float*, int64_t, int64_t, int64_t, float*);",
+    "typedef void (*panel_fn)(const float*, const float*, int64_t, int64_t, int64_t, int64_t, float*, int);",
     f"static const panel_fn PANELS[{COLS + 1}] = {{0, " + ", ".join(f"panel{nb}" for nb in range(1, COLS + 1)) + "};",
-    f"/* P [np, K, {ROWS}] (contiguous), X [K, n] (contiguous) -> Y [np, n, {ROWS}]. */",
+    f"/* P [np, K, {ROWS}] (contiguous), X [K, n] (contiguous) -> Y [np, n, {ROWS}]. With more than {COLS}",
+    f"   columns, k runs in blocks of {K_BLOCK} so that the column passes after the first read the",
+    "   panel block from L1 instead of memory. */",
     "void equibot_fewcol_matmul(const float* P, const float* X, float* Y, int64_t np, int64_t K, int64_t n) {",
+    f"  const int64_t kb = n > {COLS} ? {K_BLOCK} : K;",
     "  for (int64_t b = 0; b < np; ++b)",
-    f"    for (int64_t j0 = 0; j0 < n; j0 += {COLS})",
-    f"      PANELS[n - j0 < {COLS} ? n - j0 : {COLS}](P + b * K * {ROWS}, X, K, n, j0, Y + b * n * {ROWS});",
+    "    for (int64_t k0 = 0; k0 < K; k0 += kb)",
+    f"      for (int64_t j0 = 0; j0 < n; j0 += {COLS})",
+    f"        PANELS[n - j0 < {COLS} ? n - j0 : {COLS}](P + b * K * {ROWS}, X, k0, k0 + kb < K ? k0 + kb : K, n, j0,",
+    f"                                               Y + b * n * {ROWS}, k0 > 0);",
     "}",
     "",
 ])

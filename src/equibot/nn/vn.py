@@ -187,6 +187,10 @@ def vn_activation(q: torch.Tensor, k: torch.Tensor, act: Callable[[torch.Tensor]
         # Under torch.compile the plain formula lets the compiler fuse it and derive its backward
         # (the hand-written backward below exists to save memory and passes in eager mode).
         return _vn_activation_formula(q, k, act)
+    if not (torch.is_grad_enabled() and (q.requires_grad or k.requires_grad)):
+        # Inference: the same arithmetic without autograd.Function's per-call cost (about 0.1 ms,
+        # which at batch 1 is as much as the arithmetic itself).
+        return torch.addcmul(q, _vn_coefficient(q, k, act), k)
     return _VNActivation.apply(q, k, act)
 
 
