@@ -6,6 +6,8 @@ r"""Reference numbers behind experiments/mobile/README.md, from the evaluated ru
   flaps, cloth and box start where the scene puts them, not at zero reward.
 * ``episode_difference_vs_original``: per run and setup, the mean |score(setup) − score(original)|
   over episodes with the same seed.
+* ``paired_change_vs_original``: per run and setup, the mean of score(setup) − score(original)
+  over the same seeds, its standard error and the per-episode values.
 
     python experiments/mobile/analysis.py --work runs/exp_mobile --out experiments/mobile/analysis.json \
         [--dir close=runs/exp_mobile/close_lr1e-3] [--tasks close --episodes 10 --setups original RSP]
@@ -26,7 +28,7 @@ from equibot.io import atomic_write_text
 from equibot.policies import load_policy
 from equibot.tasks import get_task
 
-SETUPS = ("original", "R", "S", "P", "RSP")
+SETUPS = ("original", "R", "S", "S_uniform", "P", "RSP", "RSP_uniform")
 
 
 def main() -> None:
@@ -38,6 +40,9 @@ def main() -> None:
     ap.add_argument("--tasks", nargs="+", default=["fold", "cover", "close"])
     ap.add_argument("--episodes", type=int, default=2, help="the evaluation's episodes per setup")
     ap.add_argument("--setups", nargs="+", default=list(SETUPS), choices=SETUPS, help="the evaluation's setups")
+    ap.add_argument("--do-nothing", action=argparse.BooleanOptionalAction, default=True,
+                    help="roll out the standing-still reference (--no-do-nothing: only the per-episode differences)")
+    ap.add_argument("--workers", type=int, default=1, help="parallel processes for the standing-still rollouts")
     args = ap.parse_args()
     out = json.loads(args.out.read_text()) if args.out.exists() else {}  # resumable: finished cells are kept
     seeds = list(range(100_000, 100_000 + args.episodes))
@@ -55,24 +60,32 @@ def main() -> None:
         task = get_task(task_name)
         config = load_policy(list_checkpoints(runs[0])[-1]).config
         still = ConstantActionPolicy(config, np.zeros(config.action_layout.size, dtype=np.float32))
-        ref = out.setdefault("do_nothing", {}).setdefault(task_name, {})
-        for setup in args.setups:
+        ref = out.setdefault("do_nothing", {}).setdefault(task_name, {}) if args.do_nothing else {}
+        for setup in args.setups if args.do_nothing else []:
             if setup in ref and ref[setup]["n"] == len(seeds):
                 continue
-            eps = evaluate(still, task, setup, seeds, num_workers=1, desc=f"{task_name} do-nothing {setup}")
+            eps = evaluate(still, task, setup, seeds, num_workers=args.workers, desc=f"{task_name} do-nothing {setup}")
             scores = [e["score"] for e in eps]
             ref[setup] = {"mean": float(np.mean(scores)), "std": float(np.std(scores)), "n": len(scores), "scores": scores}
             atomic_write_text(args.out, json.dumps(out, indent=2) + "\n")
-        out.setdefault("episode_difference_vs_original", {})[task_name] = {}  # recomputed from these runs
+        for key in ("episode_difference_vs_original", "paired_change_vs_original"):
+            out.setdefault(key, {})[task_name] = {}  # recomputed from these runs
         for run in runs:
             base = {e["seed"]: e["score"] for e in json.loads((run / "eval" / "original.json").read_text())["episodes"]}
             for setup in [st for st in args.setups if st != "original"]:
                 path = run / "eval" / f"{setup}.json"
                 if path.exists():
                     eps = json.loads(path.read_text())["episodes"]
-                    diff = [abs(e["score"] - base[e["seed"]]) for e in eps]
+                    signed = np.array([e["score"] - base[e["seed"]] for e in eps])
                     out.setdefault("episode_difference_vs_original", {}).setdefault(task_name, {}).setdefault(
-                        run.name, {})[setup] = float(np.mean(diff))
+                        run.name, {})[setup] = float(np.mean(np.abs(signed)))
+                    # the paired mean change and its standard error (same seeds, so the scenes' own
+                    # difficulty cancels): is a drop from the original score larger than its noise?
+                    out.setdefault("paired_change_vs_original", {}).setdefault(task_name, {}).setdefault(
+                        run.name, {})[setup] = {
+                        "mean": float(signed.mean()),
+                        "stderr": float(signed.std(ddof=1) / np.sqrt(len(signed))) if len(signed) > 1 else None,
+                        "n": len(signed), "per_episode": [float(v) for v in signed]}
         atomic_write_text(args.out, json.dumps(out, indent=2) + "\n")
     print(json.dumps({k: v for k, v in out.items() if k == "do_nothing"}, indent=1))
 
