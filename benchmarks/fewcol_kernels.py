@@ -20,7 +20,7 @@ from _common import cpu_description, median_time, publish_table
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--columns", type=int, nargs="+", default=[3, 12, 24, 48])
+    ap.add_argument("--columns", type=int, nargs="+", default=[3, 12, 24, 36, 48])
     ap.add_argument("--shapes", nargs="+", default=["1024x3072", "2048x2048", "512x1536"], metavar="OxK",
                     help="weight shapes (default: a 1024 -> 1024 kernel-3 convolution, a FiLM layer of the 1024 level, "
                          "a 512 -> 512 convolution)")

@@ -23,7 +23,7 @@ def _rel(a, b):
     return float((a - b).norm() / b.norm())
 
 
-@pytest.mark.parametrize("o, k, n", [(1024, 3072, 12), (520, 301, 1), (257, 260, 13), (64, 1100, 48), (2048, 64, 24)])
+@pytest.mark.parametrize("o, k, n", [(1024, 3072, 12), (520, 301, 1), (257, 260, 13), (64, 1100, 32), (2048, 64, 24)])
 def test_equals_torch_on_parameters_and_their_views(kernel, o, k, n):
     g = torch.Generator().manual_seed(o + k + n)
     w = torch.nn.Parameter(torch.randn(o, k, generator=g))

@@ -214,7 +214,8 @@ def test_precomputed_film_gives_the_same_chunk(monkeypatch, config_cls, policy_c
     obs = {k: v.double() for k, v in _obs(batch).items()}
     noise = torch.randn(4, cfg.pred_horizon, cfg.action_layout.size, dtype=torch.float64)
     block = policy.noise_pred_net._blocks()[0]
-    film_layer = getattr(block, "cond_encoder", None) or block.cond_encoder_l1
+    # DP: the Linear of cond_encoder = (Mish, Linear), which the batched pass calls directly
+    film_layer = block.cond_encoder[1] if hasattr(block, "cond_encoder") else block.cond_encoder_l1
     calls = []
     film_layer.register_forward_hook(lambda *_: calls.append(1))
     fast = policy.predict_action_chunk(obs, initial_noise=noise, generator=torch.Generator().manual_seed(0))

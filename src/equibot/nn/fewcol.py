@@ -38,8 +38,9 @@ from torch.utils.weak import WeakIdKeyDictionary
 
 __all__ = ["enable", "disable", "enabled", "available", "eligible", "matmul", "linear", "MAX_COLUMNS", "MIN_WEIGHT_ELEMS"]
 
-# Beyond ~48 columns a product does enough arithmetic per weight that torch's blocked GEMM wins.
-MAX_COLUMNS = 48
+# Beyond about 32 columns a product does enough arithmetic per weight that the kernel is bound by
+# its FMAs, and torch's blocked GEMM is as fast or faster (benchmarks/results-fewcol-kernels.md).
+MAX_COLUMNS = 32
 # Small weights stay in cache between steps; packing them gains nothing.
 MIN_WEIGHT_ELEMS = 1 << 16
 
