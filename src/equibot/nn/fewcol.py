@@ -46,7 +46,9 @@ MIN_WEIGHT_ELEMS = 1 << 16
 
 ROWS = 8  # rows of W per packed panel: one 8-float vector per k
 COLS = 12  # columns per pass: 12 accumulators + the weight vector + a broadcast fit AVX2's 16 registers
-K_BLOCK = 256  # k per block when n > COLS: a panel block of 8 KB stays in L1 across the column passes
+# k per block when n > COLS, so that a panel block of 8 KB stays in L1 across the column passes
+# (a small gain: 3.7 -> 3.9 GB/s at 24 columns, measured in one process beside a training run).
+K_BLOCK = 256
 
 
 def _panel_function(nb: int) -> str:
