@@ -87,15 +87,14 @@ def executed_actions(
     preds, targets, valids = [], [], []
     was_training = policy.training
     policy.eval()
-    try:
-        with torch.no_grad():
-            for start in range(0, len(picks), batch_size):
-                idx = picks[start : start + batch_size]
-                samples = [ds[int(i)] for i in idx]
-                obs = {k: torch.stack([s[k] for s in samples]) for k in ("pc", "state")}
-                targets.append(torch.stack([s["action"] for s in samples])[:, :ha].double().numpy())
-                preds.append(policy.predict_action_chunk(obs, generator=gen)[:, :ha].double().cpu().numpy())
-                valids.append(np.stack([~ds.window_indices(int(i))[2][:ha] for i in idx]))
+    try:  # gradients are off for the whole function (the decorator)
+        for start in range(0, len(picks), batch_size):
+            idx = picks[start : start + batch_size]
+            samples = [ds[int(i)] for i in idx]
+            obs = {k: torch.stack([s[k] for s in samples]) for k in ("pc", "state")}
+            targets.append(torch.stack([s["action"] for s in samples])[:, :ha].double().numpy())
+            preds.append(policy.predict_action_chunk(obs, generator=gen)[:, :ha].double().cpu().numpy())
+            valids.append(np.stack([~ds.window_indices(int(i))[2][:ha] for i in idx]))
     finally:
         policy.train(was_training)
     return np.concatenate(preds), np.concatenate(targets), np.concatenate(valids)
