@@ -49,9 +49,13 @@ COLS = 12  # columns per pass: 12 accumulators + the weight vector + a broadcast
 # k per block when n > COLS, so that a panel block of 8 KB stays in L1 across the column passes
 # (a small gain: 3.7 -> 3.9 GB/s at 24 columns, measured in one process beside a training run).
 K_BLOCK = 256
+# Software prefetch of the panel this many floats (2 KB) ahead of the loads. A single core's
+# hardware prefetcher does not keep enough reads in flight for a stream consumed this slowly
+# (12 FMAs per 32 bytes): 6.8 -> 10.9 GB/s at 12 columns (benchmarks/README.md). 0 turns it off.
+PREFETCH_FLOATS = 512
 
 
-def _panel_function(nb: int) -> str:
+def _panel_function(nb: int, prefetch: int = PREFETCH_FLOATS) -> str:
     """C for columns j0..j0+nb-1 of Y = W X on rows k0..k1-1 of one panel p [K, 8] (rows 8b..8b+7
     of W), into y [n, 8], adding to y's values when ``add`` is set. Per k: one load of the panel,
     nb broadcasts of X[k, j], nb FMAs.
@@ -66,6 +70,7 @@ def _panel_function(nb: int) -> str:
         f"static void panel{nb}(const float* p, const float* x, int64_t k0, int64_t k1, int64_t n, int64_t j0, float* y, int add) {{",
         *[f"  __m256 {a} = add ? _mm256_loadu_ps(y + (j0 + {j}) * {ROWS}) : _mm256_setzero_ps();" for j, a in enumerate(acc)],
         "  for (int64_t k = k0; k < k1; ++k) {",
+        *([f"    _mm_prefetch((const char*)(p + k * {ROWS} + {prefetch}), _MM_HINT_T0);"] if prefetch else []),
         f"    const __m256 w = _mm256_loadu_ps(p + k * {ROWS});",
         "    const float* xk = x + k * n + j0;",
         *[f"    {a} = _mm256_fmadd_ps(w, _mm256_broadcast_ss(xk + {j}), {a});" for j, a in enumerate(acc)],
@@ -75,25 +80,30 @@ def _panel_function(nb: int) -> str:
     ])
 
 
-_SOURCE = "\n".join([
-    "#include <immintrin.h>",
-    "#include <stdint.h>",
-    *[_panel_function(nb) for nb in range(1, COLS + 1)],
-    "typedef void (*panel_fn)(const float*, const float*, int64_t, int64_t, int64_t, int64_t, float*, int);",
-    f"static const panel_fn PANELS[{COLS + 1}] = {{0, " + ", ".join(f"panel{nb}" for nb in range(1, COLS + 1)) + "};",
-    f"/* P [np, K, {ROWS}] (contiguous), X [K, n] (contiguous) -> Y [np, n, {ROWS}]. With more than {COLS}",
-    f"   columns, k runs in blocks of {K_BLOCK} so that the column passes after the first read the",
-    "   panel block from L1 instead of memory. */",
-    "void equibot_fewcol_matmul(const float* P, const float* X, float* Y, int64_t np, int64_t K, int64_t n) {",
-    f"  const int64_t kb = n > {COLS} ? {K_BLOCK} : K;",
-    "  for (int64_t b = 0; b < np; ++b)",
-    "    for (int64_t k0 = 0; k0 < K; k0 += kb)",
-    f"      for (int64_t j0 = 0; j0 < n; j0 += {COLS})",
-    f"        PANELS[n - j0 < {COLS} ? n - j0 : {COLS}](P + b * K * {ROWS}, X, k0, k0 + kb < K ? k0 + kb : K, n, j0,",
-    f"                                               Y + b * n * {ROWS}, k0 > 0);",
-    "}",
-    "",
-])
+def _kernel_source(prefetch: int = PREFETCH_FLOATS) -> str:
+    """The C source of the kernel (see :func:`_panel_function`)."""
+    return "\n".join([
+        "#include <immintrin.h>",
+        "#include <stdint.h>",
+        *[_panel_function(nb, prefetch) for nb in range(1, COLS + 1)],
+        "typedef void (*panel_fn)(const float*, const float*, int64_t, int64_t, int64_t, int64_t, float*, int);",
+        f"static const panel_fn PANELS[{COLS + 1}] = {{0, " + ", ".join(f"panel{nb}" for nb in range(1, COLS + 1)) + "};",
+        f"/* P [np, K, {ROWS}] (contiguous), X [K, n] (contiguous) -> Y [np, n, {ROWS}]. With more than {COLS}",
+        f"   columns, k runs in blocks of {K_BLOCK} so that the column passes after the first read the",
+        "   panel block from L1 instead of memory. */",
+        "void equibot_fewcol_matmul(const float* P, const float* X, float* Y, int64_t np, int64_t K, int64_t n) {",
+        f"  const int64_t kb = n > {COLS} ? {K_BLOCK} : K;",
+        "  for (int64_t b = 0; b < np; ++b)",
+        "    for (int64_t k0 = 0; k0 < K; k0 += kb)",
+        f"      for (int64_t j0 = 0; j0 < n; j0 += {COLS})",
+        f"        PANELS[n - j0 < {COLS} ? n - j0 : {COLS}](P + b * K * {ROWS}, X, k0, k0 + kb < K ? k0 + kb : K, n, j0,",
+        f"                                               Y + b * n * {ROWS}, k0 > 0);",
+        "}",
+        "",
+    ])
+
+
+_SOURCE = _kernel_source()
 _CFLAGS = ["-O3", "-mavx2", "-mfma", "-shared", "-fPIC"]
 
 _state = {"enabled": False, "lib": None, "error": None}
