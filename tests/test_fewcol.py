@@ -80,3 +80,58 @@ def test_policy_chunks_match_without_the_kernel(kernel, config_cls, policy_cls):
         plain = policy.predict_action_chunk(obs, initial_noise=noise)
     assert any(fewcol._packed.get(p) is not None for p in policy.parameters())  # the kernel did run
     assert _rel(fast, plain) < 1e-4
+
+
+@pytest.mark.parametrize("b, c, length, k, stride, pad", [(1, 64, 4, 3, 1, 1), (2, 5, 16, 3, 2, 1), (1, 7, 8, 1, 1, 0), (3, 4, 5, 5, 1, 2)])
+def test_im2col_equals_unfold(kernel, b, c, length, k, stride, pad):
+    from equibot.nn.conv1d import im2col
+
+    g = torch.Generator().manual_seed(length * k)
+    x = torch.randn(c, b, 3, length, generator=g).transpose(0, 1)  # a strided view, as the U-Net's inputs are
+    with torch.no_grad():
+        fast = fewcol.im2col(x, k, stride, pad)
+        fewcol.disable()
+        plain = im2col(x, k, stride, pad)
+    assert fast is not None and torch.equal(fast, plain)
+
+
+def _vn_reference(q, k, act, scale, bias):
+    from equibot.nn.vn import _vn_activation_formula
+
+    out = _vn_activation_formula(q.double(), k.double(), act)
+    if scale is not None:
+        out = scale.double()[:, :, None, None] * out + bias.double()[..., None]
+    return out
+
+
+@pytest.mark.parametrize("act", [torch.nn.functional.relu, torch.nn.functional.mish])
+@pytest.mark.parametrize("shape, film", [((1, 256, 3, 4), True), ((2, 9, 3, 16), False), ((24, 40, 3), False)])
+def test_fused_vn_activation_equals_the_formula(kernel, act, shape, film):
+    g = torch.Generator().manual_seed(len(shape))
+    q = 4 * torch.randn(shape, generator=g)  # Mish's tails (p up to about +-20) included
+    k = torch.randn(shape, generator=g)
+    k[:, 0] = 0  # |k| = 0: the nonlinearity is the identity there (eps clamp)
+    scale = torch.randn(shape[:2], generator=g) if film else None
+    bias = torch.randn(*shape[:2], 3, generator=g) if film else None
+    other = torch.nn.functional.relu if act is torch.nn.functional.mish else torch.nn.functional.mish
+    with torch.no_grad():
+        fast = fewcol.vn_activation(q, k, act, 1e-12, scale, bias)
+        wrong = fewcol.vn_activation(q, k, other, 1e-12, scale, bias)  # a control: the check can fail
+    exact = _vn_reference(q, k, act, scale, bias)
+    assert fast is not None and fast.shape == q.shape
+    assert float((fast.double() - exact).norm() / exact.norm()) < 1e-6
+    assert float((wrong.double() - exact).norm() / exact.norm()) > 1e-3
+    if not film:
+        assert torch.equal(fast[:, 0], q[:, 0])  # |k| = 0: exactly the identity
+
+
+def test_fused_helpers_step_aside_when_not_eligible(kernel):
+    q = torch.randn(1, 8, 3, 4)
+    with torch.no_grad():
+        assert fewcol.vn_activation(q, q, torch.nn.functional.gelu, 1e-12) is None  # only ReLU and Mish are in C
+        assert fewcol.vn_activation(q.double(), q.double(), torch.nn.functional.relu, 1e-12) is None
+    assert fewcol.vn_activation(q, q, torch.nn.functional.relu, 1e-12) is None  # gradients enabled (training)
+    assert fewcol.im2col(q, 3, 1, 1) is None
+    fewcol.disable()
+    with torch.no_grad():
+        assert fewcol.vn_activation(q, q, torch.nn.functional.relu, 1e-12) is None and fewcol.im2col(q, 3, 1, 1) is None

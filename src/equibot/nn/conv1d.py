@@ -75,7 +75,11 @@ def im2col(x: torch.Tensor, k: int, stride: int = 1, pad: int = 0) -> torch.Tens
     over L, applied alike to each of the D rows (D = 3 for vector features, 1 for plain ones)."""
     if torch.compiler.is_compiling() or not (x.requires_grad and torch.is_grad_enabled()):
         # Compiled, the plain unfold is fused and its backward derived; without a gradient for x
-        # (inference, or an input that is data) it is fewer operations than the tap loop.
+        # (inference, or an input that is data) it is fewer operations than the tap loop, and with
+        # the few-column kernel enabled one C pass (the strided copy of unfold is slow for L = 4..16).
+        cols = fewcol.im2col(x, k, stride, pad)
+        if cols is not None:
+            return cols
         c = x.shape[1]
         windows = F.pad(x, (pad, pad)).unfold(-1, k, stride)  # [B, C, D, L', k]
         return windows.permute(1, 4, 0, 2, 3).reshape(c * k, -1)

@@ -1,4 +1,4 @@
-"""Opt-in CPU kernel for the few-column matrix products of batch-1 inference.
+"""Opt-in CPU kernels for batch-1 inference: the few-column matrix products and the work around them.
 
 At batch 1 every product in the U-Nets is ``W [O, K] @ X [K, n]`` with few columns (n = 3·L for
 vector features, L = 4..16 steps; the FiLM pass has 3·K_steps), so its time is the time to read W
@@ -6,7 +6,14 @@ from memory. torch's CPU back-ends read such products at about half of this mach
 bandwidth (``benchmarks/latency_floor.py``, ``benchmarks/fewcol_kernels.py``). This module holds a
 small AVX2/FMA kernel that streams a panel-packed copy of W: ``P [ceil(O/8), K, 8]`` (eight rows of
 W, k-major), up to twelve columns of X per pass, so that each k costs one 8-row load, one
-broadcast of X[k, j] and one FMA per column.
+broadcast of X[k, j] and one FMA per column, with a software prefetch a little ahead of the loads.
+
+Once the products are fast, the rest of a denoising step is dozens of small torch operations per
+layer (the strided copy of im2col, the xyz-axis slices and broadcasts of the VN nonlinearity, the
+FiLM affine), each costing more in per-call overhead than in arithmetic. The same library does
+those in C: :func:`im2col` (the columns of a temporal convolution) and :func:`vn_activation` (the
+VN nonlinearity, optionally followed by the U-Net's vector FiLM), one pass each. The layers call
+them when enabled and eligible (same rules as the products) and fall back to torch otherwise.
 
 Use::
 
@@ -36,7 +43,8 @@ from pathlib import Path
 import torch
 from torch.utils.weak import WeakIdKeyDictionary
 
-__all__ = ["enable", "disable", "enabled", "available", "eligible", "matmul", "linear", "MAX_COLUMNS", "MIN_WEIGHT_ELEMS"]
+__all__ = ["enable", "disable", "enabled", "available", "eligible", "matmul", "linear", "im2col", "vn_activation",
+           "MAX_COLUMNS", "MIN_WEIGHT_ELEMS"]
 
 # Beyond about 32 columns a product does enough arithmetic per weight that the kernel is bound by
 # its FMAs, and torch's blocked GEMM is as fast or faster (benchmarks/results-fewcol-kernels.md).
@@ -48,6 +56,8 @@ ROWS = 8  # rows of W per packed panel: one 8-float vector per k
 COLS = 12  # columns per pass: 12 accumulators + the weight vector + a broadcast fit AVX2's 16 registers
 # k per block when n > COLS, so that a panel block of 8 KB stays in L1 across the column passes
 # (a small gain: 3.7 -> 3.9 GB/s at 24 columns, measured in one process beside a training run).
+# Panels of 24 rows with 4 columns per pass (3 loads + 4 broadcasts per 12 FMAs instead of 1 + 12)
+# were faster on isolated products from 36 columns on, but made no difference to a DDIM-8 chunk.
 K_BLOCK = 256
 # Software prefetch of the panel this many floats (2 KB) ahead of the loads. A single core's
 # hardware prefetcher does not keep enough reads in flight for a stream consumed this slowly
@@ -56,14 +66,12 @@ PREFETCH_FLOATS = 512
 
 
 def _panel_function(nb: int, prefetch: int = PREFETCH_FLOATS) -> str:
-    """C for columns j0..j0+nb-1 of Y = W X on rows k0..k1-1 of one panel p [K, 8] (rows 8b..8b+7
-    of W), into y [n, 8], adding to y's values when ``add`` is set. Per k: one load of the panel,
-    nb broadcasts of X[k, j], nb FMAs.
+    """C for columns j0..j0+nb-1 of Y = W X on k0..k1-1 of one panel p [K, 8] (rows 8b..8b+7 of
+    W), into y [n, 8], adding to y's values when ``add`` is set. Per k: one load of the panel, nb
+    broadcasts of X[k, j], nb FMAs.
 
     The accumulators are spelled out as named variables: with an array, gcc keeps them in memory
-    and stores all of them on every k, which makes the loop store-bound (2.5x slower here). A
-    16-row panel with 6 columns per pass (fewer loads per FMA) measured no faster at 24 columns and
-    slower at 12.
+    and stores all of them on every k, which makes the loop store-bound (2.5x slower here).
     """
     acc = [f"a{j}" for j in range(nb)]
     return "\n".join([
@@ -80,33 +88,94 @@ def _panel_function(nb: int, prefetch: int = PREFETCH_FLOATS) -> str:
     ])
 
 
-def _kernel_source(prefetch: int = PREFETCH_FLOATS) -> str:
-    """The C source of the kernel (see :func:`_panel_function`)."""
+def _matmul_function() -> str:
+    """C of ``equibot_fewcol_matmul``: P [np, K, 8] (contiguous), X [K, n] (contiguous) -> Y [O, n]
+    (contiguous, O <= np·8). Each panel's 8 x n block is accumulated in a local buffer, then
+    written to its rows of Y."""
+    return "\n".join([
+        *[_panel_function(nb) for nb in range(1, COLS + 1)],
+        f"static const panel_fn PANELS[{COLS + 1}] = {{0, " + ", ".join(f"panel{nb}" for nb in range(1, COLS + 1)) + "};",
+        "void equibot_fewcol_matmul(const float* P, const float* X, float* Y, int64_t np, int64_t K, int64_t n, int64_t O) {",
+        f"  float acc[n * {ROWS}];",
+        f"  const int64_t kb = n > {COLS} ? {K_BLOCK} : K;",
+        "  for (int64_t b = 0; b < np; ++b) {",
+        "    for (int64_t k0 = 0; k0 < K; k0 += kb)",
+        f"      for (int64_t j0 = 0; j0 < n; j0 += {COLS})",
+        f"        PANELS[n - j0 < {COLS} ? n - j0 : {COLS}](P + b * K * {ROWS}, X, k0, k0 + kb < K ? k0 + kb : K, n, j0, acc, k0 > 0);",
+        f"    const int64_t m = O - b * {ROWS} < {ROWS} ? O - b * {ROWS} : {ROWS};",
+        "    for (int64_t r = 0; r < m; ++r)",
+        f"      for (int64_t j = 0; j < n; ++j) Y[(b * {ROWS} + r) * n + j] = acc[j * {ROWS} + r];",
+        "  }",
+        "}",
+    ])
+
+
+def _kernel_source() -> str:
+    """The C source of the library: the products, im2col and the fused VN nonlinearity."""
     return "\n".join([
         "#include <immintrin.h>",
         "#include <stdint.h>",
-        *[_panel_function(nb, prefetch) for nb in range(1, COLS + 1)],
+        "#include <math.h>",
         "typedef void (*panel_fn)(const float*, const float*, int64_t, int64_t, int64_t, int64_t, float*, int);",
-        f"static const panel_fn PANELS[{COLS + 1}] = {{0, " + ", ".join(f"panel{nb}" for nb in range(1, COLS + 1)) + "};",
-        f"/* P [np, K, {ROWS}] (contiguous), X [K, n] (contiguous) -> Y [np, n, {ROWS}]. With more than {COLS}",
-        f"   columns, k runs in blocks of {K_BLOCK} so that the column passes after the first read the",
-        "   panel block from L1 instead of memory. */",
-        "void equibot_fewcol_matmul(const float* P, const float* X, float* Y, int64_t np, int64_t K, int64_t n) {",
-        f"  const int64_t kb = n > {COLS} ? {K_BLOCK} : K;",
-        "  for (int64_t b = 0; b < np; ++b)",
-        "    for (int64_t k0 = 0; k0 < K; k0 += kb)",
-        f"      for (int64_t j0 = 0; j0 < n; j0 += {COLS})",
-        f"        PANELS[n - j0 < {COLS} ? n - j0 : {COLS}](P + b * K * {ROWS}, X, k0, k0 + kb < K ? k0 + kb : K, n, j0,",
-        f"                                               Y + b * n * {ROWS}, k0 > 0);",
+        _matmul_function(),
+        "",
+        "/* Columns of a 1-D convolution: x rows (b, d) at x + b*sb + d*sd (time contiguous, length L) ->",
+        "   cols [C*k, B*D*Lo] with cols[(c, j), (b, d, t)] = x[c, b, d, t*stride + j - pad], zero outside 0..L-1. */",
+        "void equibot_im2col(const float* x, float* cols, int64_t C, int64_t B, int64_t D, int64_t L, int64_t sc, int64_t sb,",
+        "                    int64_t sd, int64_t k, int64_t stride, int64_t pad, int64_t Lo) {",
+        "  const int64_t n = B * D * Lo;",
+        "  for (int64_t c = 0; c < C; ++c)",
+        "    for (int64_t j = 0; j < k; ++j) {",
+        "      float* out = cols + (c * k + j) * n;",
+        "      for (int64_t b = 0; b < B; ++b)",
+        "        for (int64_t d = 0; d < D; ++d) {",
+        "          const float* row = x + c * sc + b * sb + d * sd;",
+        "          for (int64_t t = 0; t < Lo; ++t) {",
+        "            const int64_t src = t * stride + j - pad;",
+        "            *out++ = (src >= 0 && src < L) ? row[src] : 0.0f;",
+        "          }",
+        "        }",
+        "    }",
+        "}",
+        "",
+        "/* mish(p) = p tanh(softplus(p)) = p n / (n + 2) with n = e^p (e^p + 2): one exponential. */",
+        "static inline float act_fn(float p, int act) {",
+        "  if (act == 0) return p > 0.0f ? p : 0.0f;",
+        "  if (p > 20.0f) return p;  /* tanh(softplus(p)) == 1 in float32 */",
+        "  const float e = expf(p), n = e * (e + 2.0f);",
+        "  return p * n / (n + 2.0f);",
+        "}",
+        "",
+        "/* The VN nonlinearity q + (act(p) - p) k / |k|, p = <q, k> / |k| (|k| clamped to eps), for",
+        "   q, k, out [R, 3, L] (contiguous; R = batch x channels), then optionally FiLM:",
+        "   out = scale[r] * out + bias[r, xyz] when scale (and bias) are not NULL. act: 0 ReLU, 1 Mish. */",
+        "void equibot_vn_act(const float* q, const float* k, float* out, int64_t R, int64_t L, int act, float eps,",
+        "                    const float* scale, const float* bias) {",
+        "  for (int64_t r = 0; r < R; ++r) {",
+        "    const float *q0 = q + r * 3 * L, *q1 = q0 + L, *q2 = q1 + L;",
+        "    const float *k0 = k + r * 3 * L, *k1 = k0 + L, *k2 = k1 + L;",
+        "    float *o0 = out + r * 3 * L, *o1 = o0 + L, *o2 = o1 + L;",
+        "    const float s = scale ? scale[r] : 1.0f;",
+        "    const float b0 = bias ? bias[3 * r] : 0.0f, b1 = bias ? bias[3 * r + 1] : 0.0f, b2 = bias ? bias[3 * r + 2] : 0.0f;",
+        "    for (int64_t t = 0; t < L; ++t) {",
+        "      float norm = sqrtf(k0[t] * k0[t] + k1[t] * k1[t] + k2[t] * k2[t]);",
+        "      norm = norm < eps ? eps : norm;",
+        "      const float p = (q0[t] * k0[t] + q1[t] * k1[t] + q2[t] * k2[t]) / norm;",
+        "      const float c = (act_fn(p, act) - p) / norm;",
+        "      float v0 = q0[t] + c * k0[t], v1 = q1[t] + c * k1[t], v2 = q2[t] + c * k2[t];",
+        "      if (scale) { v0 = s * v0 + b0; v1 = s * v1 + b1; v2 = s * v2 + b2; }",
+        "      o0[t] = v0; o1[t] = v1; o2[t] = v2;",
+        "    }",
+        "  }",
         "}",
         "",
     ])
 
 
 _SOURCE = _kernel_source()
-_CFLAGS = ["-O3", "-mavx2", "-mfma", "-shared", "-fPIC"]
+_CFLAGS = ["-O3", "-mavx2", "-mfma", "-shared", "-fPIC", "-lm"]
 
-_state = {"enabled": False, "lib": None, "error": None}
+_state = {"enabled": False, "lib": None, "im2col": None, "vn_act": None, "error": None}
 # parameter -> {(shape, stride, storage offset) of the view: (parameter version, packed copy)}; weak
 # identity keys, so a freed model frees its packed copies too.
 _packed = WeakIdKeyDictionary()
@@ -134,10 +203,14 @@ def _build():
                         raise RuntimeError(f"{cc} failed: {done.stderr.strip()[-500:]}")
                     os.replace(lib, path)  # atomic: a concurrent or interrupted build never leaves half a library
             lib = ctypes.CDLL(str(path))
-            fn = lib.equibot_fewcol_matmul
-            fn.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_int64] * 3
-            fn.restype = None
-            _state["lib"] = fn
+            ptr, i64 = ctypes.c_void_p, ctypes.c_int64
+            for name, argtypes in (("equibot_fewcol_matmul", [ptr] * 3 + [i64] * 4),
+                                   ("equibot_im2col", [ptr] * 2 + [i64] * 11),
+                                   ("equibot_vn_act", [ptr] * 3 + [i64] * 2 + [ctypes.c_int, ctypes.c_float, ptr, ptr])):
+                getattr(lib, name).argtypes = argtypes
+                getattr(lib, name).restype = None
+            _state["im2col"], _state["vn_act"] = lib.equibot_im2col, lib.equibot_vn_act
+            _state["lib"] = lib.equibot_fewcol_matmul
         except (OSError, RuntimeError) as e:  # no compiler, no AVX2 support in the toolchain, ...
             _state["error"] = f"{type(e).__name__}: {e}"
     return _state["lib"]
@@ -226,12 +299,12 @@ def matmul(weight: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     param = _eligible(weight, x)
     if param is None:
         return weight @ x
-    panels = _panels(param, weight)
     x = x.contiguous()
     k, n = x.shape
-    y = x.new_empty(panels.shape[0], n, ROWS)
-    _state["lib"](panels.data_ptr(), x.data_ptr(), y.data_ptr(), panels.shape[0], k, n)
-    return y.transpose(1, 2).reshape(-1, n)[: weight.shape[0]]
+    panels = _panels(param, weight)
+    y = x.new_empty(weight.shape[0], n)
+    _state["lib"](panels.data_ptr(), x.data_ptr(), y.data_ptr(), panels.shape[0], k, n, weight.shape[0])
+    return y
 
 
 def linear(layer: torch.nn.Linear, s: torch.Tensor) -> torch.Tensor:
@@ -240,3 +313,54 @@ def linear(layer: torch.nn.Linear, s: torch.Tensor) -> torch.Tensor:
         return layer(s)
     out = matmul(layer.weight, s.t()).t()
     return out if layer.bias is None else out + layer.bias
+
+
+# The elementwise work around the products: at batch 1 each of these is a few dozen small torch
+# operations (strided copies, slices over the xyz axis, broadcasts) whose per-call cost adds up to
+# as much as the products themselves; in C each is one pass over its data.
+
+def _fused_ok(*tensors: torch.Tensor) -> bool:
+    if not _state["enabled"] or torch.is_grad_enabled() or torch.compiler.is_compiling() or torch.get_num_threads() != 1:
+        return False
+    return all(t.dtype == torch.float32 and t.device.type == "cpu" for t in tensors)
+
+
+def im2col(x: torch.Tensor, k: int, stride: int, pad: int) -> torch.Tensor | None:
+    """:func:`equibot.nn.conv1d.im2col` of x [B, C, D, L] in one C pass, or None when not enabled
+    (or not eligible: gradients, threads, dtype; see the module docstring)."""
+    if not _fused_ok(x) or x.stride(-1) != 1:
+        return None
+    b, c, d, length = x.shape
+    out_len = (length + 2 * pad - k) // stride + 1
+    cols = x.new_empty(c * k, b * d * out_len)
+    sb, sc, sd, _ = x.stride()
+    _state["im2col"](x.data_ptr(), cols.data_ptr(), c, b, d, length, sc, sb, sd, k, stride, pad, out_len)
+    return cols
+
+
+ACTIVATIONS = {torch.nn.functional.relu: 0, torch.nn.functional.mish: 1}
+
+
+def vn_activation(q: torch.Tensor, k: torch.Tensor, act, eps: float, scale: torch.Tensor | None = None,
+                  bias: torch.Tensor | None = None) -> torch.Tensor | None:
+    """The VN nonlinearity ``q + (act(p) - p) k / max(|k|, eps)`` (``p = <q, k> / max(|k|, eps)``) of q, k
+    [B, C, 3, *rest] in one C pass, then FiLM ``scale [B, C] · out + bias [B, C, 3]`` if given; None
+    when not enabled or not eligible (act other than ReLU / Mish, gradients, threads, dtype)."""
+    code = ACTIVATIONS.get(act)
+    extra = [t for t in (scale, bias) if t is not None]
+    if code is None or q.shape != k.shape or q.dim() < 3 or q.shape[2] != 3 or not _fused_ok(q, k, *extra):
+        return None
+    q, k = q.contiguous(), k.contiguous()
+    rows = q.shape[0] * q.shape[1]
+    length = q.numel() // (3 * rows)
+    out = torch.empty_like(q)
+    if scale is None and bias is not None:
+        scale = torch.ones(rows)
+    if scale is not None:
+        scale = scale.contiguous()
+        bias = bias.contiguous() if bias is not None else torch.zeros(rows, 3)
+        if scale.numel() != rows or bias.numel() != 3 * rows:
+            return None
+    _state["vn_act"](q.data_ptr(), k.data_ptr(), out.data_ptr(), rows, length, code, eps,
+                     None if scale is None else scale.data_ptr(), None if scale is None else bias.data_ptr())
+    return out

@@ -61,12 +61,8 @@ class VecConditionalResidualBlock1D(nn.Module):
 
         ``film`` may hold precomputed :meth:`film` output (then cond and scalar_cond are unused).
         """
-        out = self.blocks[0](x)
         bias, scale = self.film(cond, scalar_cond) if film is None else film
-        if self.cond_predict_scale:
-            out = scale[:, :, None, None] * out + bias[..., None]
-        else:
-            out = out + bias[..., None]
+        out = self.blocks[0](x, film=(bias, scale if self.cond_predict_scale else None))
         out = self.blocks[1](out)
         return out + self.residual_conv(x)
 

@@ -189,8 +189,9 @@ def vn_activation(q: torch.Tensor, k: torch.Tensor, act: Callable[[torch.Tensor]
         return _vn_activation_formula(q, k, act)
     if not (torch.is_grad_enabled() and (q.requires_grad or k.requires_grad)):
         # Inference: the same arithmetic without autograd.Function's per-call cost (about 0.1 ms,
-        # which at batch 1 is as much as the arithmetic itself).
-        return torch.addcmul(q, _vn_coefficient(q, k, act), k)
+        # which at batch 1 is as much as the arithmetic itself), in one C pass if fewcol is enabled.
+        fused = fewcol.vn_activation(q, k, act, NORM_EPS)
+        return fused if fused is not None else torch.addcmul(q, _vn_coefficient(q, k, act), k)
     return _VNActivation.apply(q, k, act)
 
 
@@ -580,6 +581,9 @@ class VecConv1dBlock(nn.Module):
     """Length-preserving per-coordinate convolution followed by the VN-Mish nonlinearity.
 
     No GroupNorm: a norm over channels and time would not commute with rotation of the vectors.
+    ``forward(x, film=None)``: x [B, C_in, 3, L] -> [B, C_out, 3, L]; ``film = (bias [B, C_out, 3],
+    scale [B, C_out] or None)`` applies the U-Net's vector FiLM ``scale · out + bias`` to the
+    output (fused with the nonlinearity when :mod:`equibot.nn.fewcol` is enabled).
     """
 
     def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 3):
@@ -589,5 +593,16 @@ class VecConv1dBlock(nn.Module):
             VecActivation(out_channels, F.mish),
         )
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.block(x)
+    def forward(self, x: torch.Tensor, film: tuple[torch.Tensor, torch.Tensor | None] | None = None) -> torch.Tensor:
+        conv, act = self.block
+        if film is None:
+            return act(conv(x))
+        q = conv(x)
+        k = act.lin_dir(q)[0]
+        bias, scale = film
+        if not (torch.is_grad_enabled() and (q.requires_grad or k.requires_grad)):
+            fused = fewcol.vn_activation(q, k, act.act, NORM_EPS, scale, bias)
+            if fused is not None:
+                return fused
+        out = vn_activation(q, k, act.act)
+        return (out if scale is None else scale[:, :, None, None] * out) + bias[..., None]
