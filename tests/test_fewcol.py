@@ -135,3 +135,20 @@ def test_fused_helpers_step_aside_when_not_eligible(kernel):
     fewcol.disable()
     with torch.no_grad():
         assert fewcol.vn_activation(q, q, torch.nn.functional.relu, 1e-12) is None and fewcol.im2col(q, 3, 1, 1) is None
+
+
+@pytest.mark.parametrize("b, n, k", [(2, 1024, 8), (3, 50, 1), (1, 17, 17)])
+def test_knn_equals_torch(kernel, b, n, k):
+    from equibot.nn.knn import knn
+
+    g = torch.Generator().manual_seed(n)
+    points = torch.randn(b, n, 3, generator=g)
+    fast = fewcol.knn(points, k)
+    fewcol.disable()
+    plain = knn(points, k)
+    assert fast is not None and fast.dtype == torch.int64
+    assert torch.equal(fast[..., 0], torch.arange(n).expand(b, n))  # self first
+    # the same neighbours in the same order; where two distances tie to float32 rounding, either order
+    d = (points[:, :, None] - points.gather(1, fast.reshape(b, -1, 1).expand(-1, -1, 3)).view(b, n, k, 3)).norm(dim=-1)
+    d_plain = (points[:, :, None] - points.gather(1, plain.reshape(b, -1, 1).expand(-1, -1, 3)).view(b, n, k, 3)).norm(dim=-1)
+    assert torch.allclose(d, d_plain, atol=1e-5) and (fast == plain).float().mean() > 0.99

@@ -11,8 +11,9 @@ broadcast of X[k, j] and one FMA per column, with a software prefetch a little a
 Once the products are fast, the rest of a denoising step is dozens of small torch operations per
 layer (the strided copy of im2col, the xyz-axis slices and broadcasts of the VN nonlinearity, the
 FiLM affine), each costing more in per-call overhead than in arithmetic. The same library does
-those in C: :func:`im2col` (the columns of a temporal convolution) and :func:`vn_activation` (the
-VN nonlinearity, optionally followed by the U-Net's vector FiLM), one pass each. The layers call
+those in C: :func:`im2col` (the columns of a temporal convolution), :func:`vn_activation` (the
+VN nonlinearity, optionally followed by the U-Net's vector FiLM), one pass each, and the encoder's
+:func:`knn` (distances and selection per query, no N x N matrix). The layers call
 them when enabled and eligible (same rules as the products) and fall back to torch otherwise.
 
 Use::
@@ -43,7 +44,7 @@ from pathlib import Path
 import torch
 from torch.utils.weak import WeakIdKeyDictionary
 
-__all__ = ["enable", "disable", "enabled", "available", "eligible", "matmul", "linear", "im2col", "vn_activation",
+__all__ = ["enable", "disable", "enabled", "available", "eligible", "matmul", "linear", "im2col", "vn_activation", "knn",
            "MAX_COLUMNS", "MIN_WEIGHT_ELEMS"]
 
 # Beyond about 32 columns a product does enough arithmetic per weight that the kernel is bound by
@@ -138,6 +139,36 @@ def _kernel_source() -> str:
         "    }",
         "}",
         "",
+        "/* k nearest neighbours of every point of each cloud, self first, then ascending |p|^2 - 2 q.p",
+        "   (the ranking of |q - p|^2): points [B, N, 3] (contiguous) -> idx [B, N, k] (int64). work holds",
+        "   4N floats (the cloud as separate x, y, z, |p|^2 arrays, so the distance loop vectorises) + N. */",
+        "void equibot_knn(const float* points, int64_t* idx, int64_t B, int64_t N, int64_t k, float* work) {",
+        "  float *px = work, *py = px + N, *pz = py + N, *sq = pz + N, *d = sq + N;",
+        "  float best[64]; int64_t arg[64];",
+        "  for (int64_t b = 0; b < B; ++b) {",
+        "    const float* p = points + b * N * 3;",
+        "    for (int64_t j = 0; j < N; ++j) {",
+        "      px[j] = p[3 * j]; py[j] = p[3 * j + 1]; pz[j] = p[3 * j + 2];",
+        "      sq[j] = px[j] * px[j] + py[j] * py[j] + pz[j] * pz[j];",
+        "    }",
+        "    for (int64_t i = 0; i < N; ++i) {",
+        "      const float qx = -2.0f * px[i], qy = -2.0f * py[i], qz = -2.0f * pz[i];",
+        "      for (int64_t j = 0; j < N; ++j) d[j] = sq[j] + qx * px[j] + qy * py[j] + qz * pz[j];",
+        "      int64_t m = 0;  /* the m best of d[j], j != i, sorted ascending, at most k - 1 */",
+        "      for (int64_t j = 0; j < N; ++j) {",
+        "        const float v = d[j];",
+        "        if (j == i || (m == k - 1 && v >= best[m - 1])) continue;",
+        "        int64_t s = m < k - 1 ? m++ : m - 1;",
+        "        while (s > 0 && best[s - 1] > v) { best[s] = best[s - 1]; arg[s] = arg[s - 1]; --s; }",
+        "        best[s] = v; arg[s] = j;",
+        "      }",
+        "      int64_t* out = idx + (b * N + i) * k;",
+        "      out[0] = i;",
+        "      for (int64_t s = 0; s < k - 1; ++s) out[s + 1] = arg[s];",
+        "    }",
+        "  }",
+        "}",
+        "",
         "/* mish(p) = p tanh(softplus(p)) = p n / (n + 2) with n = e^p (e^p + 2): one exponential. */",
         "static inline float act_fn(float p, int act) {",
         "  if (act == 0) return p > 0.0f ? p : 0.0f;",
@@ -175,7 +206,7 @@ def _kernel_source() -> str:
 _SOURCE = _kernel_source()
 _CFLAGS = ["-O3", "-mavx2", "-mfma", "-shared", "-fPIC", "-lm"]
 
-_state = {"enabled": False, "lib": None, "im2col": None, "vn_act": None, "error": None}
+_state = {"enabled": False, "lib": None, "im2col": None, "vn_act": None, "knn": None, "error": None}
 # parameter -> {(shape, stride, storage offset) of the view: (parameter version, packed copy)}; weak
 # identity keys, so a freed model frees its packed copies too.
 _packed = WeakIdKeyDictionary()
@@ -206,10 +237,11 @@ def _build():
             ptr, i64 = ctypes.c_void_p, ctypes.c_int64
             for name, argtypes in (("equibot_fewcol_matmul", [ptr] * 3 + [i64] * 4),
                                    ("equibot_im2col", [ptr] * 2 + [i64] * 11),
+                                   ("equibot_knn", [ptr] * 2 + [i64] * 3 + [ptr]),
                                    ("equibot_vn_act", [ptr] * 3 + [i64] * 2 + [ctypes.c_int, ctypes.c_float, ptr, ptr])):
                 getattr(lib, name).argtypes = argtypes
                 getattr(lib, name).restype = None
-            _state["im2col"], _state["vn_act"] = lib.equibot_im2col, lib.equibot_vn_act
+            _state["im2col"], _state["vn_act"], _state["knn"] = lib.equibot_im2col, lib.equibot_vn_act, lib.equibot_knn
             _state["lib"] = lib.equibot_fewcol_matmul
         except (OSError, RuntimeError) as e:  # no compiler, no AVX2 support in the toolchain, ...
             _state["error"] = f"{type(e).__name__}: {e}"
@@ -319,8 +351,12 @@ def linear(layer: torch.nn.Linear, s: torch.Tensor) -> torch.Tensor:
 # operations (strided copies, slices over the xyz axis, broadcasts) whose per-call cost adds up to
 # as much as the products themselves; in C each is one pass over its data.
 
-def _fused_ok(*tensors: torch.Tensor) -> bool:
-    if not _state["enabled"] or torch.is_grad_enabled() or torch.compiler.is_compiling() or torch.get_num_threads() != 1:
+def _fused_ok(*tensors: torch.Tensor, differentiable: bool = True) -> bool:
+    """Whether the C helpers may run on ``tensors``; ``differentiable=False`` for results that carry
+    no gradient whatever the grad mode (neighbour indices)."""
+    if not _state["enabled"] or torch.compiler.is_compiling() or torch.get_num_threads() != 1:
+        return False
+    if differentiable and torch.is_grad_enabled():
         return False
     return all(t.dtype == torch.float32 and t.device.type == "cpu" for t in tensors)
 
@@ -342,18 +378,21 @@ ACTIVATIONS = {torch.nn.functional.relu: 0, torch.nn.functional.mish: 1}
 
 
 def vn_activation(q: torch.Tensor, k: torch.Tensor, act, eps: float, scale: torch.Tensor | None = None,
-                  bias: torch.Tensor | None = None) -> torch.Tensor | None:
+                  bias: torch.Tensor | None = None, out: torch.Tensor | None = None) -> torch.Tensor | None:
     """The VN nonlinearity ``q + (act(p) - p) k / max(|k|, eps)`` (``p = <q, k> / max(|k|, eps)``) of q, k
-    [B, C, 3, *rest] in one C pass, then FiLM ``scale [B, C] · out + bias [B, C, 3]`` if given; None
-    when not enabled or not eligible (act other than ReLU / Mish, gradients, threads, dtype)."""
+    [B, C, 3, *rest] in one C pass, then FiLM ``scale [B, C] · out + bias [B, C, 3]`` if given; into
+    ``out`` (contiguous, q's shape) if given. None when not enabled or not eligible (act other than
+    ReLU / Mish, gradients, threads, dtype)."""
     code = ACTIVATIONS.get(act)
     extra = [t for t in (scale, bias) if t is not None]
     if code is None or q.shape != k.shape or q.dim() < 3 or q.shape[2] != 3 or not _fused_ok(q, k, *extra):
         return None
+    if out is not None and (out.shape != q.shape or not out.is_contiguous() or not _fused_ok(out)):
+        return None
     q, k = q.contiguous(), k.contiguous()
     rows = q.shape[0] * q.shape[1]
     length = q.numel() // (3 * rows)
-    out = torch.empty_like(q)
+    out = torch.empty_like(q) if out is None else out
     if scale is None and bias is not None:
         scale = torch.ones(rows)
     if scale is not None:
@@ -364,3 +403,21 @@ def vn_activation(q: torch.Tensor, k: torch.Tensor, act, eps: float, scale: torc
     _state["vn_act"](q.data_ptr(), k.data_ptr(), out.data_ptr(), rows, length, code, eps,
                      None if scale is None else scale.data_ptr(), None if scale is None else bias.data_ptr())
     return out
+
+
+# Neighbour lists longer than this go to torch (the C selection keeps them in a fixed-size buffer).
+KNN_MAX_K = 64
+
+
+def knn(points: torch.Tensor, k: int) -> torch.Tensor | None:
+    """:func:`equibot.nn.knn.knn` (self first, then ascending distance) in C, without the [B, N, N]
+    distance matrix and its top-k: points [B, N, 3] -> idx [B, N, k] (int64); None when not enabled
+    or not eligible. Exact ties may be ordered differently from torch's topk."""
+    if not _fused_ok(points, differentiable=False) or points.dim() != 3 or points.shape[-1] != 3 or not 1 <= k <= min(KNN_MAX_K, points.shape[1]):
+        return None
+    b, n, _ = points.shape
+    points = points.contiguous()
+    idx = torch.empty(b, n, k, dtype=torch.int64)
+    work = points.new_empty(5 * n)
+    _state["knn"](points.data_ptr(), idx.data_ptr(), b, n, k, work.data_ptr())
+    return idx
