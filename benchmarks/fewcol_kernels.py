@@ -38,6 +38,9 @@ def main() -> None:
         fewcol.enable()
     except RuntimeError as e:
         raise SystemExit(str(e))
+    # Measure the kernel at every requested width, also above the limit the layers use
+    # (fewcol.MAX_COLUMNS), which is where this table says the kernel stops winning.
+    policy_limit, fewcol.MAX_COLUMNS = fewcol.MAX_COLUMNS, max(fewcol.MAX_COLUMNS, *args.columns)
 
     buf = torch.ones(2**28)  # 1 GiB
     bandwidth = buf.numel() * 4 / median_time(buf.sum, args.repeats, warmup=1) / 1e9
@@ -62,7 +65,8 @@ def main() -> None:
         weights.clear()  # free this shape's matrices before the next
     header = (f"Conditions: {cpu_description()}, torch {torch.__version__}, one thread, fp32, about {args.weights_mb:.0f} MB "
               f"of distinct weights per shape, medians of {args.repeats} passes over them, {date.today()}.\n\n"
-              f"Streaming read bandwidth (sum over a 1 GiB buffer): {bandwidth:.1f} GB/s.\n\n"
+              f"Streaming read bandwidth (sum over a 1 GiB buffer): {bandwidth:.1f} GB/s. The layers send products with at most "
+              f"{policy_limit} columns (`fewcol.MAX_COLUMNS`) to the kernel; wider ones are measured here all the same.\n\n"
               "| weight O x K | columns n | torch `W @ X` (GB/s) | kernel (GB/s) | kernel / torch | kernel's error vs float64 |\n"
               "|---|---:|---:|---:|---:|---:|")
     publish_table(header + "\n" + "\n".join(rows), args.out, "fewcol_kernels.py")

@@ -152,3 +152,18 @@ def test_knn_equals_torch(kernel, b, n, k):
     d = (points[:, :, None] - points.gather(1, fast.reshape(b, -1, 1).expand(-1, -1, 3)).view(b, n, k, 3)).norm(dim=-1)
     d_plain = (points[:, :, None] - points.gather(1, plain.reshape(b, -1, 1).expand(-1, -1, 3)).view(b, n, k, 3)).norm(dim=-1)
     assert torch.allclose(d, d_plain, atol=1e-5) and (fast == plain).float().mean() > 0.99
+
+
+@pytest.mark.parametrize("c, o, d, length, k", [(256, 512, 3, 4, 3), (300, 256, 1, 16, 5), (512, 256, 3, 8, 3), (256, 300, 1, 2, 5)])
+def test_conv1d_same_equals_the_convolution(kernel, c, o, d, length, k):
+    g = torch.Generator().manual_seed(c + length)
+    w = torch.nn.Parameter(torch.randn(o, c, k, generator=g) / c**0.5)
+    x = torch.randn(c, 1, d, length, generator=g).transpose(0, 1)  # a strided view [1, C, D, L]
+    with torch.no_grad():
+        fast = fewcol.conv1d_same(x, w, k // 2)
+        exact = torch.nn.functional.conv1d(x[0].transpose(0, 1).double(), w.double(), padding=k // 2)  # [D, O, L]
+    assert fast is not None and fast.shape == (1, o, d, length)
+    assert _rel(fast[0].transpose(0, 1).double(), exact) < 1e-6
+    with torch.no_grad():
+        assert fewcol.conv1d_same(x, w, k // 2 + 1) is None  # not length-keeping: the general path
+        assert fewcol.conv1d_same(torch.cat([x, x]), w, k // 2) is None  # batch 2: the general path

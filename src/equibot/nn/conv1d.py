@@ -99,6 +99,10 @@ class GemmConv1d(nn.Conv1d):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         out_ch, in_ch, k = self.weight.shape
+        if self.stride[0] == 1:
+            fast = fewcol.conv1d_same(x[:, :, None], self.weight, self.padding[0])  # batch-1 inference with fewcol
+            if fast is not None:
+                return fast[:, :, 0] if self.bias is None else fast[:, :, 0] + self.bias[:, None]
         b = x.shape[0]
         cols = im2col(x[:, :, None], k, self.stride[0], self.padding[0])  # [C*k, B*L']
         weight = self.weight.reshape(out_ch, in_ch * k)

@@ -44,7 +44,7 @@ from pathlib import Path
 import torch
 from torch.utils.weak import WeakIdKeyDictionary
 
-__all__ = ["enable", "disable", "enabled", "available", "eligible", "matmul", "linear", "im2col", "vn_activation", "knn",
+__all__ = ["enable", "disable", "enabled", "available", "eligible", "matmul", "linear", "im2col", "conv1d_same", "vn_activation", "knn",
            "MAX_COLUMNS", "MIN_WEIGHT_ELEMS"]
 
 # Beyond about 32 columns a product does enough arithmetic per weight that the kernel is bound by
@@ -117,6 +117,7 @@ def _kernel_source() -> str:
         "#include <immintrin.h>",
         "#include <stdint.h>",
         "#include <math.h>",
+        "#include <string.h>",
         "typedef void (*panel_fn)(const float*, const float*, int64_t, int64_t, int64_t, int64_t, float*, int);",
         _matmul_function(),
         "",
@@ -125,18 +126,41 @@ def _kernel_source() -> str:
         "void equibot_im2col(const float* x, float* cols, int64_t C, int64_t B, int64_t D, int64_t L, int64_t sc, int64_t sb,",
         "                    int64_t sd, int64_t k, int64_t stride, int64_t pad, int64_t Lo) {",
         "  const int64_t n = B * D * Lo;",
+        "  int64_t lo[k], hi[k];  /* outputs lo[j]..hi[j]-1 of tap j read the input, the others the zero padding */",
+        "  for (int64_t j = 0; j < k; ++j) {",
+        "    lo[j] = pad - j > 0 ? (pad - j + stride - 1) / stride : 0;",
+        "    hi[j] = L - 1 + pad - j >= 0 ? (L - 1 + pad - j) / stride + 1 : 0;",
+        "    hi[j] = hi[j] > Lo ? Lo : (hi[j] < lo[j] ? lo[j] : hi[j]);",
+        "  }",
+        "  float* out = cols;",
         "  for (int64_t c = 0; c < C; ++c)",
-        "    for (int64_t j = 0; j < k; ++j) {",
-        "      float* out = cols + (c * k + j) * n;",
+        "    for (int64_t j = 0; j < k; ++j)",
         "      for (int64_t b = 0; b < B; ++b)",
-        "        for (int64_t d = 0; d < D; ++d) {",
-        "          const float* row = x + c * sc + b * sb + d * sd;",
-        "          for (int64_t t = 0; t < Lo; ++t) {",
-        "            const int64_t src = t * stride + j - pad;",
-        "            *out++ = (src >= 0 && src < L) ? row[src] : 0.0f;",
-        "          }",
+        "        for (int64_t d = 0; d < D; ++d, out += Lo) {",
+        "          const float* row = x + c * sc + b * sb + d * sd + j - pad;",
+        "          int64_t t = 0;",
+        "          for (; t < lo[j]; ++t) out[t] = 0.0f;",
+        "          for (; t < hi[j]; ++t) out[t] = row[t * stride];",
+        "          for (; t < Lo; ++t) out[t] = 0.0f;",
         "        }",
-        "    }",
+        "}",
+        "",
+        "/* Tap-major columns of a stride-1 convolution that keeps the length, for one sample: x [C, M]",
+        "   (C channels of D rows of length L back to back, M = D*L) -> cols [k, C, M] with",
+        "   cols[j, c, d*L + t] = x[c, d*L + t + j - pad], zero where t + j - pad falls outside 0..L-1.",
+        "   Each tap is one shifted copy of the whole input plus a few zeros at the row ends, instead of",
+        "   C*D*k copies of L floats. */",
+        "void equibot_im2col_taps(const float* x, float* cols, int64_t C, int64_t M, int64_t L, int64_t k, int64_t pad) {",
+        "  const int64_t total = C * M;",
+        "  for (int64_t j = 0; j < k; ++j) {",
+        "    float* out = cols + j * total;",
+        "    const int64_t s = j - pad, a = s < 0 ? -s : s;",
+        "    if (a >= L) { memset(out, 0, total * sizeof(float)); continue; }",
+        "    if (s >= 0) { memcpy(out, x + s, (total - s) * sizeof(float)); memset(out + total - s, 0, s * sizeof(float)); }",
+        "    else { memset(out, 0, a * sizeof(float)); memcpy(out + a, x, (total - a) * sizeof(float)); }",
+        "    if (s > 0) for (int64_t r0 = 0; r0 < total; r0 += L) for (int64_t t = L - s; t < L; ++t) out[r0 + t] = 0.0f;",
+        "    if (s < 0) for (int64_t r0 = 0; r0 < total; r0 += L) for (int64_t t = 0; t < a; ++t) out[r0 + t] = 0.0f;",
+        "  }",
         "}",
         "",
         "/* k nearest neighbours of every point of each cloud, self first, then ascending |p|^2 - 2 q.p",
@@ -184,33 +208,69 @@ def _kernel_source() -> str:
         "  }",
         "}",
         "",
-        "/* mish(p) = p tanh(softplus(p)) = p n / (n + 2) with n = e^p (e^p + 2): one exponential. */",
-        "static inline float act_fn(float p, int act) {",
-        "  if (act == 0) return p > 0.0f ? p : 0.0f;",
-        "  if (p > 20.0f) return p;  /* tanh(softplus(p)) == 1 in float32 */",
-        "  const float e = expf(p), n = e * (e + 2.0f);",
-        "  return p * n / (n + 2.0f);",
+        "/* e^x for eight floats (Cephes' expf: range reduction by ln 2, degree-6 polynomial; ~1 ulp). */",
+        "static inline __m256 exp8(__m256 x) {",
+        "  x = _mm256_min_ps(_mm256_max_ps(x, _mm256_set1_ps(-87.3f)), _mm256_set1_ps(88.3f));",
+        "  const __m256 f = _mm256_round_ps(_mm256_mul_ps(x, _mm256_set1_ps(1.44269504088896341f)), _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);",
+        "  x = _mm256_fnmadd_ps(f, _mm256_set1_ps(0.693359375f), x);",
+        "  x = _mm256_fnmadd_ps(f, _mm256_set1_ps(-2.12194440e-4f), x);",
+        "  __m256 y = _mm256_set1_ps(1.9875691500e-4f);",
+        "  y = _mm256_fmadd_ps(y, x, _mm256_set1_ps(1.3981999507e-3f));",
+        "  y = _mm256_fmadd_ps(y, x, _mm256_set1_ps(8.3334519073e-3f));",
+        "  y = _mm256_fmadd_ps(y, x, _mm256_set1_ps(4.1665795894e-2f));",
+        "  y = _mm256_fmadd_ps(y, x, _mm256_set1_ps(1.6666665459e-1f));",
+        "  y = _mm256_fmadd_ps(y, x, _mm256_set1_ps(5.0000001201e-1f));",
+        "  y = _mm256_fmadd_ps(y, _mm256_mul_ps(x, x), _mm256_add_ps(x, _mm256_set1_ps(1.0f)));",
+        "  const __m256i e = _mm256_slli_epi32(_mm256_add_epi32(_mm256_cvtps_epi32(f), _mm256_set1_epi32(127)), 23);",
+        "  return _mm256_mul_ps(y, _mm256_castsi256_ps(e));",
+        "}",
+        "",
+        "/* mish(p) = p tanh(softplus(p)) = p n / (n + 2) with n = e^p (e^p + 2): one exponential;",
+        "   p above 20 is its own mish in float32. */",
+        "static inline __m256 mish8(__m256 p) {",
+        "  const __m256 e = exp8(_mm256_min_ps(p, _mm256_set1_ps(20.0f)));",
+        "  const __m256 n = _mm256_mul_ps(e, _mm256_add_ps(e, _mm256_set1_ps(2.0f)));",
+        "  const __m256 m = _mm256_div_ps(_mm256_mul_ps(p, n), _mm256_add_ps(n, _mm256_set1_ps(2.0f)));",
+        "  return _mm256_blendv_ps(m, p, _mm256_cmp_ps(p, _mm256_set1_ps(20.0f), _CMP_GT_OQ));",
         "}",
         "",
         "/* The VN nonlinearity q + (act(p) - p) k / |k|, p = <q, k> / |k| (|k| clamped to eps), for",
         "   q, k, out [R, 3, L] (contiguous; R = batch x channels), then optionally FiLM:",
-        "   out = scale[r] * out + bias[r, xyz] when scale (and bias) are not NULL. act: 0 ReLU, 1 Mish. */",
+        "   out = scale[r] * out + bias[r, xyz] when scale (and bias) are not NULL. act: 0 ReLU, 1 Mish.",
+        "   Blocks of 256 elements (r, t): the invariants |k| and p, then act eight at a time, then the output. */",
         "void equibot_vn_act(const float* q, const float* k, float* out, int64_t R, int64_t L, int act, float eps,",
         "                    const float* scale, const float* bias) {",
-        "  for (int64_t r = 0; r < R; ++r) {",
-        "    const float *q0 = q + r * 3 * L, *q1 = q0 + L, *q2 = q1 + L;",
-        "    const float *k0 = k + r * 3 * L, *k1 = k0 + L, *k2 = k1 + L;",
-        "    float *o0 = out + r * 3 * L, *o1 = o0 + L, *o2 = o1 + L;",
-        "    const float s = scale ? scale[r] : 1.0f;",
-        "    const float b0 = bias ? bias[3 * r] : 0.0f, b1 = bias ? bias[3 * r + 1] : 0.0f, b2 = bias ? bias[3 * r + 2] : 0.0f;",
-        "    for (int64_t t = 0; t < L; ++t) {",
-        "      float norm = sqrtf(k0[t] * k0[t] + k1[t] * k1[t] + k2[t] * k2[t]);",
+        "  float nb[256], cb[256];",
+        "  const int64_t total = R * L;",
+        "  int64_t r = 0, t = 0;",
+        "  for (int64_t i0 = 0; i0 < total; i0 += 256) {",
+        "    const int64_t cnt = total - i0 < 256 ? total - i0 : 256;",
+        "    int64_t rr = r, tt = t;",
+        "    for (int64_t u = 0; u < cnt; ++u) {",
+        "      const int64_t o = rr * 3 * L + tt;",
+        "      const float k0 = k[o], k1 = k[o + L], k2 = k[o + 2 * L];",
+        "      float norm = sqrtf(k0 * k0 + k1 * k1 + k2 * k2);",
         "      norm = norm < eps ? eps : norm;",
-        "      const float p = (q0[t] * k0[t] + q1[t] * k1[t] + q2[t] * k2[t]) / norm;",
-        "      const float c = (act_fn(p, act) - p) / norm;",
-        "      float v0 = q0[t] + c * k0[t], v1 = q1[t] + c * k1[t], v2 = q2[t] + c * k2[t];",
-        "      if (scale) { v0 = s * v0 + b0; v1 = s * v1 + b1; v2 = s * v2 + b2; }",
-        "      o0[t] = v0; o1[t] = v1; o2[t] = v2;",
+        "      nb[u] = norm;",
+        "      cb[u] = (q[o] * k0 + q[o + L] * k1 + q[o + 2 * L] * k2) / norm;",
+        "      if (++tt == L) { tt = 0; ++rr; }",
+        "    }",
+        "    for (int64_t u = cnt; u < ((cnt + 7) & ~7); ++u) { nb[u] = 1.0f; cb[u] = 0.0f; }",
+        "    for (int64_t u = 0; u < cnt; u += 8) {",
+        "      const __m256 p = _mm256_loadu_ps(cb + u);",
+        "      const __m256 a = act ? mish8(p) : _mm256_max_ps(p, _mm256_setzero_ps());",
+        "      _mm256_storeu_ps(cb + u, _mm256_div_ps(_mm256_sub_ps(a, p), _mm256_loadu_ps(nb + u)));",
+        "    }",
+        "    for (int64_t u = 0; u < cnt; ++u) {",
+        "      const int64_t o = r * 3 * L + t;",
+        "      const float c = cb[u];",
+        "      float v0 = q[o] + c * k[o], v1 = q[o + L] + c * k[o + L], v2 = q[o + 2 * L] + c * k[o + 2 * L];",
+        "      if (scale) {",
+        "        const float s = scale[r];",
+        "        v0 = s * v0 + bias[3 * r]; v1 = s * v1 + bias[3 * r + 1]; v2 = s * v2 + bias[3 * r + 2];",
+        "      }",
+        "      out[o] = v0; out[o + L] = v1; out[o + 2 * L] = v2;",
+        "      if (++t == L) { t = 0; ++r; }",
         "    }",
         "  }",
         "}",
@@ -221,7 +281,7 @@ def _kernel_source() -> str:
 _SOURCE = _kernel_source()
 _CFLAGS = ["-O3", "-mavx2", "-mfma", "-shared", "-fPIC", "-lm"]
 
-_state = {"enabled": False, "lib": None, "im2col": None, "vn_act": None, "knn": None, "error": None}
+_state = {"enabled": False, "lib": None, "im2col": None, "im2col_taps": None, "vn_act": None, "knn": None, "error": None}
 # parameter -> {(shape, stride, storage offset) of the view: (parameter version, packed copy)}; weak
 # identity keys, so a freed model frees its packed copies too.
 _packed = WeakIdKeyDictionary()
@@ -253,10 +313,12 @@ def _build():
             for name, argtypes in (("equibot_fewcol_matmul", [ptr] * 3 + [i64] * 4),
                                    ("equibot_im2col", [ptr] * 2 + [i64] * 11),
                                    ("equibot_knn", [ptr] * 2 + [i64] * 3 + [ptr]),
+                                   ("equibot_im2col_taps", [ptr] * 2 + [i64] * 5),
                                    ("equibot_vn_act", [ptr] * 3 + [i64] * 2 + [ctypes.c_int, ctypes.c_float, ptr, ptr])):
                 getattr(lib, name).argtypes = argtypes
                 getattr(lib, name).restype = None
             _state["im2col"], _state["vn_act"], _state["knn"] = lib.equibot_im2col, lib.equibot_vn_act, lib.equibot_knn
+            _state["im2col_taps"] = lib.equibot_im2col_taps
             _state["lib"] = lib.equibot_fewcol_matmul
         except (OSError, RuntimeError) as e:  # no compiler, no AVX2 support in the toolchain, ...
             _state["error"] = f"{type(e).__name__}: {e}"
@@ -323,10 +385,12 @@ def eligible(weight: torch.Tensor, x: torch.Tensor) -> bool:
 
 
 def _pack(weight: torch.Tensor) -> torch.Tensor:
-    """W [O, K] (any strides) -> P [ceil(O/ROWS), K, ROWS], rows past O zero."""
-    o, k = weight.shape
+    """W [O, K] or [O, K1, K2] (any strides; K = K1·K2, row-major) -> P [ceil(O/ROWS), K, ROWS], rows past O zero."""
+    o = weight.shape[0]
+    flat = weight.reshape(o, -1)
+    k = flat.shape[1]
     padded = weight.new_zeros(-(-o // ROWS) * ROWS, k)
-    padded[:o] = weight
+    padded[:o] = flat
     return padded.view(-1, ROWS, k).transpose(1, 2).contiguous()
 
 
@@ -352,6 +416,32 @@ def matmul(weight: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     y = x.new_empty(weight.shape[0], n)
     _state["lib"](panels.data_ptr(), x.data_ptr(), y.data_ptr(), panels.shape[0], k, n, weight.shape[0])
     return y
+
+
+def conv1d_same(x: torch.Tensor, weight: torch.Tensor, pad: int) -> torch.Tensor | None:
+    """A stride-1, length-keeping 1-D convolution (``2·pad == k - 1``) of one sample on the kernel:
+    x [1, C, D, L] (D rows sharing the kernel), weight [O, C, k] (a parameter) -> [1, O, D, L].
+
+    The columns are built tap-major ([k·C, D·L], one shifted copy of x per tap) and the weight is
+    packed to match (column j·C + c holds W[:, c, j]). None when not eligible (the rules of
+    :func:`matmul`, batch 1, this convolution shape); the caller then takes the general path.
+    """
+    if x.dim() != 4 or x.shape[0] != 1 or weight.dim() != 3 or 2 * pad != weight.shape[2] - 1 or not _fused_ok(x, weight):
+        return None
+    _, c, d, length = x.shape
+    o, _, k = weight.shape
+    n = d * length
+    param = _parameter_of(weight)
+    if param is None or n > MAX_COLUMNS or weight.numel() < MIN_WEIGHT_ELEMS:
+        return None
+    xc = x[0].contiguous()
+    cols = x.new_empty(k * c, n)
+    _state["im2col_taps"](xc.data_ptr(), cols.data_ptr(), c, n, length, k, pad)
+    taps = weight.permute(0, 2, 1)  # [O, k, C]: row-major, column j·C + c, like cols
+    panels = _panels(param, taps)
+    y = x.new_empty(o, n)
+    _state["lib"](panels.data_ptr(), cols.data_ptr(), y.data_ptr(), panels.shape[0], k * c, n, o)
+    return y.view(1, o, d, length)
 
 
 def linear(layer: torch.nn.Linear, s: torch.Tensor) -> torch.Tensor:

@@ -561,6 +561,10 @@ class VecDownsample1d(nn.Module):
         out_ch, in_ch, k = weight.shape
         if k == 1 and self.conv.stride[0] == 1 and self.conv.padding[0] == 0:
             return _channel_matmul(weight[:, :, 0], x)
+        if self.conv.stride[0] == 1:
+            fast = fewcol.conv1d_same(x, weight, self.conv.padding[0])  # batch-1 inference with fewcol enabled
+            if fast is not None:
+                return fast
         b = x.shape[0]
         cols = im2col(x, k, self.conv.stride[0], self.conv.padding[0])  # [C*k, B*3*L']
         length = cols.shape[1] // (3 * b)
