@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import platform
 import statistics
+import shlex
 import sys
 import time
 
@@ -47,4 +48,4 @@ def publish_table(table: str, out: str | None, script: str) -> None:
 
     print(table)
     if out:
-        atomic_write_text(out, f"Command: `python benchmarks/{script} {' '.join(sys.argv[1:])}`\n\n{table}\n")
+        atomic_write_text(out, f"Command: `python benchmarks/{script} {shlex.join(sys.argv[1:])}`\n\n{table}\n")

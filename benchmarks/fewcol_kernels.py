@@ -26,6 +26,9 @@ def main() -> None:
                          "a 512 -> 512 convolution)")
     ap.add_argument("--weights-mb", type=float, default=200.0, help="total size of the distinct weight matrices per shape")
     ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--prefetch", type=int, nargs="+", metavar="FLOATS",
+                    help="instead: compare builds of the kernel with these software-prefetch distances "
+                         "(floats ahead; 0 = none) on the same weights, round by round")
     ap.add_argument("--out", help="also write the markdown table to this file")
     args = ap.parse_args()
 
@@ -47,6 +50,10 @@ def main() -> None:
     del buf
 
     gen = torch.Generator().manual_seed(0)
+    if args.prefetch:
+        table = _prefetch_table(args, bandwidth, gen)
+        publish_table(table, args.out, "fewcol_kernels.py")
+        return
     rows = []
     for shape in args.shapes:
         o, k = (int(v) for v in shape.lower().split("x"))
@@ -70,6 +77,41 @@ def main() -> None:
               "| weight O x K | columns n | torch `W @ X` (GB/s) | kernel (GB/s) | kernel / torch | kernel's error vs float64 |\n"
               "|---|---:|---:|---:|---:|---:|")
     publish_table(header + "\n" + "\n".join(rows), args.out, "fewcol_kernels.py")
+
+
+def _prefetch_table(args, bandwidth: float, gen) -> str:
+    """Weight traffic (GB/s) of kernel builds that differ only in their prefetch distance, each
+    round running every build once over the same packed weights (so drift hits them alike)."""
+    import statistics
+    import time
+
+    import torch
+
+    from equibot.nn import fewcol
+
+    builds = {d: fewcol._compile(fewcol._kernel_source(d)).equibot_fewcol_matmul for d in args.prefetch}
+    rows = []
+    for shape in args.shapes:
+        o, k = (int(v) for v in shape.lower().split("x"))
+        count = max(1, round(args.weights_mb * 1e6 / (o * k * 4)))
+        panels = [fewcol._pack(torch.randn(o, k, generator=gen)) for _ in range(count)]
+        for n in args.columns:
+            x, y = torch.randn(k, n, generator=gen), torch.empty(o, n)
+            rates = {d: [] for d in builds}
+            for _ in range(args.repeats):
+                for d, fn in builds.items():
+                    start = time.perf_counter()
+                    for p in panels:
+                        fn(p.data_ptr(), x.data_ptr(), y.data_ptr(), p.shape[0], k, n, o)
+                    rates[d].append(count * o * k * 4 / (time.perf_counter() - start) / 1e9)
+            cells = " | ".join(f"{statistics.median(r):.1f}" for r in rates.values())
+            rows.append(f"| {o} x {k} | {n} | {cells} |")
+        panels.clear()
+    names = " | ".join(f"prefetch {d} floats" if d else "no prefetch" for d in builds)
+    return (f"Conditions: {cpu_description()}, one thread, fp32, about {args.weights_mb:.0f} MB of distinct weights per shape, "
+            f"medians of {args.repeats} rounds (each build once per round), {date.today()}.\n\n"
+            f"Streaming read bandwidth (sum over a 1 GiB buffer): {bandwidth:.1f} GB/s. Weight traffic in GB/s:\n\n"
+            f"| weight O x K | columns n | {names} |\n|---|---:|" + "---:|" * len(builds) + "\n" + "\n".join(rows))
 
 
 if __name__ == "__main__":

@@ -60,10 +60,11 @@ COLS = 12  # columns per pass: 12 accumulators + the weight vector + a broadcast
 # Panels of 24 rows with 4 columns per pass (3 loads + 4 broadcasts per 12 FMAs instead of 1 + 12)
 # were faster on isolated products from 36 columns on, but made no difference to a DDIM-8 chunk.
 K_BLOCK = 256
-# Software prefetch of the panel this many floats (2 KB) ahead of the loads. A single core's
+# Software prefetch of the panel this many floats (3 KB) ahead of the loads. A single core's
 # hardware prefetcher does not keep enough reads in flight for a stream consumed this slowly
-# (12 FMAs per 32 bytes): 6.8 -> 10.9 GB/s at 12 columns (benchmarks/README.md). 0 turns it off.
-PREFETCH_FLOATS = 512
+# (12 FMAs per 32 bytes): at 12 columns 7.3-7.9 -> 10.7-11.2 GB/s; 768 was the best of
+# 0/512/768/1024 over 3 to 24 columns (benchmarks/results-fewcol-prefetch.md). 0 turns it off.
+PREFETCH_FLOATS = 768
 
 
 def _panel_function(nb: int, prefetch: int = PREFETCH_FLOATS) -> str:
@@ -89,12 +90,12 @@ def _panel_function(nb: int, prefetch: int = PREFETCH_FLOATS) -> str:
     ])
 
 
-def _matmul_function() -> str:
+def _matmul_function(prefetch: int = PREFETCH_FLOATS) -> str:
     """C of ``equibot_fewcol_matmul``: P [np, K, 8] (contiguous), X [K, n] (contiguous) -> Y [O, n]
     (contiguous, O <= np·8). Each panel's 8 x n block is accumulated in a local buffer, then
     written to its rows of Y."""
     return "\n".join([
-        *[_panel_function(nb) for nb in range(1, COLS + 1)],
+        *[_panel_function(nb, prefetch) for nb in range(1, COLS + 1)],
         f"static const panel_fn PANELS[{COLS + 1}] = {{0, " + ", ".join(f"panel{nb}" for nb in range(1, COLS + 1)) + "};",
         "void equibot_fewcol_matmul(const float* P, const float* X, float* Y, int64_t np, int64_t K, int64_t n, int64_t O) {",
         f"  float acc[n * {ROWS}];",
@@ -111,170 +112,15 @@ def _matmul_function() -> str:
     ])
 
 
-def _kernel_source() -> str:
-    """The C source of the library: the products, im2col and the fused VN nonlinearity."""
+def _kernel_source(prefetch: int = PREFETCH_FLOATS) -> str:
+    """The C source of the library: the generated product kernel, then ``fewcol_helpers.c``."""
     return "\n".join([
         "#include <immintrin.h>",
         "#include <stdint.h>",
-        "#include <math.h>",
-        "#include <string.h>",
         "typedef void (*panel_fn)(const float*, const float*, int64_t, int64_t, int64_t, int64_t, float*, int);",
-        _matmul_function(),
+        _matmul_function(prefetch),
         "",
-        "/* Columns of a 1-D convolution: x rows (b, d) at x + b*sb + d*sd (time contiguous, length L) ->",
-        "   cols [C*k, B*D*Lo] with cols[(c, j), (b, d, t)] = x[c, b, d, t*stride + j - pad], zero outside 0..L-1. */",
-        "void equibot_im2col(const float* x, float* cols, int64_t C, int64_t B, int64_t D, int64_t L, int64_t sc, int64_t sb,",
-        "                    int64_t sd, int64_t k, int64_t stride, int64_t pad, int64_t Lo) {",
-        "  const int64_t n = B * D * Lo;",
-        "  int64_t lo[k], hi[k];  /* outputs lo[j]..hi[j]-1 of tap j read the input, the others the zero padding */",
-        "  for (int64_t j = 0; j < k; ++j) {",
-        "    lo[j] = pad - j > 0 ? (pad - j + stride - 1) / stride : 0;",
-        "    hi[j] = L - 1 + pad - j >= 0 ? (L - 1 + pad - j) / stride + 1 : 0;",
-        "    hi[j] = hi[j] > Lo ? Lo : (hi[j] < lo[j] ? lo[j] : hi[j]);",
-        "  }",
-        "  float* out = cols;",
-        "  for (int64_t c = 0; c < C; ++c)",
-        "    for (int64_t j = 0; j < k; ++j)",
-        "      for (int64_t b = 0; b < B; ++b)",
-        "        for (int64_t d = 0; d < D; ++d, out += Lo) {",
-        "          const float* row = x + c * sc + b * sb + d * sd + j - pad;",
-        "          int64_t t = 0;",
-        "          for (; t < lo[j]; ++t) out[t] = 0.0f;",
-        "          for (; t < hi[j]; ++t) out[t] = row[t * stride];",
-        "          for (; t < Lo; ++t) out[t] = 0.0f;",
-        "        }",
-        "}",
-        "",
-        "/* Tap-major columns of a stride-1 convolution that keeps the length, for one sample: x [C, M]",
-        "   (C channels of D rows of length L back to back, M = D*L) -> cols [k, C, M] with",
-        "   cols[j, c, d*L + t] = x[c, d*L + t + j - pad], zero where t + j - pad falls outside 0..L-1.",
-        "   Each tap is one shifted copy of the whole input plus a few zeros at the row ends, instead of",
-        "   C*D*k copies of L floats. */",
-        "void equibot_im2col_taps(const float* x, float* cols, int64_t C, int64_t M, int64_t L, int64_t k, int64_t pad) {",
-        "  const int64_t total = C * M;",
-        "  for (int64_t j = 0; j < k; ++j) {",
-        "    float* out = cols + j * total;",
-        "    const int64_t s = j - pad, a = s < 0 ? -s : s;",
-        "    if (a >= L) { memset(out, 0, total * sizeof(float)); continue; }",
-        "    if (s >= 0) { memcpy(out, x + s, (total - s) * sizeof(float)); memset(out + total - s, 0, s * sizeof(float)); }",
-        "    else { memset(out, 0, a * sizeof(float)); memcpy(out + a, x, (total - a) * sizeof(float)); }",
-        "    if (s > 0) for (int64_t r0 = 0; r0 < total; r0 += L) for (int64_t t = L - s; t < L; ++t) out[r0 + t] = 0.0f;",
-        "    if (s < 0) for (int64_t r0 = 0; r0 < total; r0 += L) for (int64_t t = 0; t < a; ++t) out[r0 + t] = 0.0f;",
-        "  }",
-        "}",
-        "",
-        "/* k nearest neighbours of every point of each cloud, self first, then ascending |p|^2 - 2 q.p",
-        "   (the ranking of |q - p|^2): points [B, N, 3] (contiguous) -> idx [B, N, k] (int64). work holds",
-        "   4N floats (the cloud as separate x, y, z, |p|^2 arrays, so the distance loop vectorises) + N. */",
-        "void equibot_knn(const float* points, int64_t* idx, int64_t B, int64_t N, int64_t k, float* work) {",
-        "  float *px = work, *py = px + N, *pz = py + N, *sq = pz + N, *d = sq + N;",
-        "  float best[64]; int64_t arg[64];",
-        "  for (int64_t b = 0; b < B; ++b) {",
-        "    const float* p = points + b * N * 3;",
-        "    for (int64_t j = 0; j < N; ++j) {",
-        "      px[j] = p[3 * j]; py[j] = p[3 * j + 1]; pz[j] = p[3 * j + 2];",
-        "      sq[j] = px[j] * px[j] + py[j] * py[j] + pz[j] * pz[j];",
-        "    }",
-        "    for (int64_t i = 0; i < N; ++i) {",
-        "      const float qx = -2.0f * px[i], qy = -2.0f * py[i], qz = -2.0f * pz[i];",
-        "      for (int64_t j = 0; j < N; ++j) d[j] = sq[j] + qx * px[j] + qy * py[j] + qz * pz[j];",
-        "      d[i] = INFINITY;  /* the point itself is listed first, below */",
-        "      int64_t m = 0;  /* the m best of d[j], j != i, sorted ascending, at most k - 1 */",
-        "      float worst = k > 1 ? INFINITY : -INFINITY;  /* a candidate must be below this */",
-        "      for (int64_t j0 = 0; j0 < N; j0 += 8) {",
-        "        /* eight distances per compare; after the first few, almost no block has a candidate */",
-        "        int mask;",
-        "        if (j0 + 8 <= N) {",
-        "          mask = _mm256_movemask_ps(_mm256_cmp_ps(_mm256_loadu_ps(d + j0), _mm256_set1_ps(worst), _CMP_LT_OQ));",
-        "        } else {",
-        "          mask = 0;",
-        "          for (int64_t j = j0; j < N; ++j) mask |= (d[j] < worst) << (j - j0);",
-        "        }",
-        "        while (mask) {",
-        "          const int64_t j = j0 + __builtin_ctz(mask);",
-        "          mask &= mask - 1;",
-        "          const float v = d[j];",
-        "          if (!(v < worst)) continue;  /* the bar rose since the compare */",
-        "          int64_t s = m < k - 1 ? m++ : m - 1;",
-        "          while (s > 0 && best[s - 1] > v) { best[s] = best[s - 1]; arg[s] = arg[s - 1]; --s; }",
-        "          best[s] = v; arg[s] = j;",
-        "          if (m == k - 1) worst = best[m - 1];",
-        "        }",
-        "      }",
-        "      int64_t* out = idx + (b * N + i) * k;",
-        "      out[0] = i;",
-        "      for (int64_t s = 0; s < k - 1; ++s) out[s + 1] = arg[s];",
-        "    }",
-        "  }",
-        "}",
-        "",
-        "/* e^x for eight floats (Cephes' expf: range reduction by ln 2, degree-6 polynomial; ~1 ulp). */",
-        "static inline __m256 exp8(__m256 x) {",
-        "  x = _mm256_min_ps(_mm256_max_ps(x, _mm256_set1_ps(-87.3f)), _mm256_set1_ps(88.3f));",
-        "  const __m256 f = _mm256_round_ps(_mm256_mul_ps(x, _mm256_set1_ps(1.44269504088896341f)), _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);",
-        "  x = _mm256_fnmadd_ps(f, _mm256_set1_ps(0.693359375f), x);",
-        "  x = _mm256_fnmadd_ps(f, _mm256_set1_ps(-2.12194440e-4f), x);",
-        "  __m256 y = _mm256_set1_ps(1.9875691500e-4f);",
-        "  y = _mm256_fmadd_ps(y, x, _mm256_set1_ps(1.3981999507e-3f));",
-        "  y = _mm256_fmadd_ps(y, x, _mm256_set1_ps(8.3334519073e-3f));",
-        "  y = _mm256_fmadd_ps(y, x, _mm256_set1_ps(4.1665795894e-2f));",
-        "  y = _mm256_fmadd_ps(y, x, _mm256_set1_ps(1.6666665459e-1f));",
-        "  y = _mm256_fmadd_ps(y, x, _mm256_set1_ps(5.0000001201e-1f));",
-        "  y = _mm256_fmadd_ps(y, _mm256_mul_ps(x, x), _mm256_add_ps(x, _mm256_set1_ps(1.0f)));",
-        "  const __m256i e = _mm256_slli_epi32(_mm256_add_epi32(_mm256_cvtps_epi32(f), _mm256_set1_epi32(127)), 23);",
-        "  return _mm256_mul_ps(y, _mm256_castsi256_ps(e));",
-        "}",
-        "",
-        "/* mish(p) = p tanh(softplus(p)) = p n / (n + 2) with n = e^p (e^p + 2): one exponential;",
-        "   p above 20 is its own mish in float32. */",
-        "static inline __m256 mish8(__m256 p) {",
-        "  const __m256 e = exp8(_mm256_min_ps(p, _mm256_set1_ps(20.0f)));",
-        "  const __m256 n = _mm256_mul_ps(e, _mm256_add_ps(e, _mm256_set1_ps(2.0f)));",
-        "  const __m256 m = _mm256_div_ps(_mm256_mul_ps(p, n), _mm256_add_ps(n, _mm256_set1_ps(2.0f)));",
-        "  return _mm256_blendv_ps(m, p, _mm256_cmp_ps(p, _mm256_set1_ps(20.0f), _CMP_GT_OQ));",
-        "}",
-        "",
-        "/* The VN nonlinearity q + (act(p) - p) k / |k|, p = <q, k> / |k| (|k| clamped to eps), for",
-        "   q, k, out [R, 3, L] (contiguous; R = batch x channels), then optionally FiLM:",
-        "   out = scale[r] * out + bias[r, xyz] when scale (and bias) are not NULL. act: 0 ReLU, 1 Mish.",
-        "   Blocks of 256 elements (r, t): the invariants |k| and p, then act eight at a time, then the output. */",
-        "void equibot_vn_act(const float* q, const float* k, float* out, int64_t R, int64_t L, int act, float eps,",
-        "                    const float* scale, const float* bias) {",
-        "  float nb[256], cb[256];",
-        "  const int64_t total = R * L;",
-        "  int64_t r = 0, t = 0;",
-        "  for (int64_t i0 = 0; i0 < total; i0 += 256) {",
-        "    const int64_t cnt = total - i0 < 256 ? total - i0 : 256;",
-        "    int64_t rr = r, tt = t;",
-        "    for (int64_t u = 0; u < cnt; ++u) {",
-        "      const int64_t o = rr * 3 * L + tt;",
-        "      const float k0 = k[o], k1 = k[o + L], k2 = k[o + 2 * L];",
-        "      float norm = sqrtf(k0 * k0 + k1 * k1 + k2 * k2);",
-        "      norm = norm < eps ? eps : norm;",
-        "      nb[u] = norm;",
-        "      cb[u] = (q[o] * k0 + q[o + L] * k1 + q[o + 2 * L] * k2) / norm;",
-        "      if (++tt == L) { tt = 0; ++rr; }",
-        "    }",
-        "    for (int64_t u = cnt; u < ((cnt + 7) & ~7); ++u) { nb[u] = 1.0f; cb[u] = 0.0f; }",
-        "    for (int64_t u = 0; u < cnt; u += 8) {",
-        "      const __m256 p = _mm256_loadu_ps(cb + u);",
-        "      const __m256 a = act ? mish8(p) : _mm256_max_ps(p, _mm256_setzero_ps());",
-        "      _mm256_storeu_ps(cb + u, _mm256_div_ps(_mm256_sub_ps(a, p), _mm256_loadu_ps(nb + u)));",
-        "    }",
-        "    for (int64_t u = 0; u < cnt; ++u) {",
-        "      const int64_t o = r * 3 * L + t;",
-        "      const float c = cb[u];",
-        "      float v0 = q[o] + c * k[o], v1 = q[o + L] + c * k[o + L], v2 = q[o + 2 * L] + c * k[o + 2 * L];",
-        "      if (scale) {",
-        "        const float s = scale[r];",
-        "        v0 = s * v0 + bias[3 * r]; v1 = s * v1 + bias[3 * r + 1]; v2 = s * v2 + bias[3 * r + 2];",
-        "      }",
-        "      out[o] = v0; out[o + L] = v1; out[o + 2 * L] = v2;",
-        "      if (++t == L) { t = 0; ++r; }",
-        "    }",
-        "  }",
-        "}",
-        "",
+        (Path(__file__).parent / "fewcol_helpers.c").read_text(),
     ])
 
 
@@ -287,36 +133,44 @@ _state = {"enabled": False, "lib": None, "im2col": None, "im2col_taps": None, "v
 _packed = WeakIdKeyDictionary()
 
 
-def _library_path() -> Path:
+def _library_path(source: str = _SOURCE) -> Path:
     root = os.environ.get("EQUIBOT_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "equibot")
-    tag = hashlib.sha1((_SOURCE + " ".join(_CFLAGS)).encode()).hexdigest()[:16]
+    tag = hashlib.sha1((source + " ".join(_CFLAGS)).encode()).hexdigest()[:16]
     return Path(root) / "kernels" / f"fewcol-{tag}.so"
 
 
+def _compile(source: str = _SOURCE) -> ctypes.CDLL:
+    """``source`` built into the cache folder (once per machine and source) and loaded.
+
+    Raises OSError or RuntimeError (no compiler, a toolchain without AVX2, ...)."""
+    path = _library_path(source)
+    if not path.exists():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=path.parent) as tmp:
+            src, lib = Path(tmp) / "fewcol.c", Path(tmp) / "fewcol.so"
+            src.write_text(source)
+            cc = os.environ.get("CC", "cc")
+            done = subprocess.run([cc, *_CFLAGS, str(src), "-o", str(lib)], capture_output=True, text=True)
+            if done.returncode != 0:
+                raise RuntimeError(f"{cc} failed: {done.stderr.strip()[-500:]}")
+            os.replace(lib, path)  # atomic: a concurrent or interrupted build never leaves half a library
+    lib = ctypes.CDLL(str(path))
+    ptr, i64 = ctypes.c_void_p, ctypes.c_int64
+    for name, argtypes in (("equibot_fewcol_matmul", [ptr] * 3 + [i64] * 4),
+                           ("equibot_im2col", [ptr] * 2 + [i64] * 11),
+                           ("equibot_knn", [ptr] * 2 + [i64] * 3 + [ptr]),
+                           ("equibot_im2col_taps", [ptr] * 2 + [i64] * 5),
+                           ("equibot_vn_act", [ptr] * 3 + [i64] * 2 + [ctypes.c_int, ctypes.c_float, ptr, ptr])):
+        getattr(lib, name).argtypes = argtypes
+        getattr(lib, name).restype = None
+    return lib
+
+
 def _build():
-    """The compiled kernel (ctypes), built once per machine into the cache folder."""
+    """The compiled library's product kernel (ctypes), built once per machine into the cache folder."""
     if _state["lib"] is None and _state["error"] is None:
-        path = _library_path()
         try:
-            if not path.exists():
-                path.parent.mkdir(parents=True, exist_ok=True)
-                with tempfile.TemporaryDirectory(dir=path.parent) as tmp:
-                    src, lib = Path(tmp) / "fewcol.c", Path(tmp) / "fewcol.so"
-                    src.write_text(_SOURCE)
-                    cc = os.environ.get("CC", "cc")
-                    done = subprocess.run([cc, *_CFLAGS, str(src), "-o", str(lib)], capture_output=True, text=True)
-                    if done.returncode != 0:
-                        raise RuntimeError(f"{cc} failed: {done.stderr.strip()[-500:]}")
-                    os.replace(lib, path)  # atomic: a concurrent or interrupted build never leaves half a library
-            lib = ctypes.CDLL(str(path))
-            ptr, i64 = ctypes.c_void_p, ctypes.c_int64
-            for name, argtypes in (("equibot_fewcol_matmul", [ptr] * 3 + [i64] * 4),
-                                   ("equibot_im2col", [ptr] * 2 + [i64] * 11),
-                                   ("equibot_knn", [ptr] * 2 + [i64] * 3 + [ptr]),
-                                   ("equibot_im2col_taps", [ptr] * 2 + [i64] * 5),
-                                   ("equibot_vn_act", [ptr] * 3 + [i64] * 2 + [ctypes.c_int, ctypes.c_float, ptr, ptr])):
-                getattr(lib, name).argtypes = argtypes
-                getattr(lib, name).restype = None
+            lib = _compile()
             _state["im2col"], _state["vn_act"], _state["knn"] = lib.equibot_im2col, lib.equibot_vn_act, lib.equibot_knn
             _state["im2col_taps"] = lib.equibot_im2col_taps
             _state["lib"] = lib.equibot_fewcol_matmul

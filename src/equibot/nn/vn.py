@@ -523,17 +523,18 @@ def point_lin_act(
     flat = y.reshape(b, c, 3, -1).contiguous()
     dtype = torch.promote_types(flat.dtype, w.dtype)
     chunk = max(1, (chunk_elems or POINT_CHUNK_ELEMS) // (w.shape[0] * flat[0, 0].numel()))
-    if fewcol.enabled() and not (torch.is_grad_enabled() and (y.requires_grad or w.requires_grad or w_dir.requires_grad)):
-        # Inference with the C helpers: the same chunks, the nonlinearity in one pass per chunk.
-        out = flat.new_empty(b, w.shape[0], *flat.shape[2:])
-        for s in range(0, b, chunk):
-            q, k = _PointLinAct._qk(flat[s : s + chunk], w, w_dir, None if bias is None else bias[s : s + chunk])
-            if fewcol.vn_activation(q, k, act, NORM_EPS, out=out[s : s + chunk]) is None:
-                torch.addcmul(q, _vn_coefficient(q, k, act), k, out=out[s : s + chunk])
-        return out.view(b, -1, *y.shape[2:]), out.mean(-1)
+    inference = not (torch.is_grad_enabled() and (y.requires_grad or w.requires_grad or w_dir.requires_grad))
     with torch.autocast(y.device.type, enabled=False):
-        out, pooled = _PointLinAct.apply(flat.to(dtype), w.to(dtype), w_dir.to(dtype),
-                                         None if bias is None else bias.to(dtype), act, chunk)
+        flat, w, w_dir, bias = flat.to(dtype), w.to(dtype), w_dir.to(dtype), None if bias is None else bias.to(dtype)
+        if inference and fewcol.enabled():
+            # The same chunks without the autograd Function, the nonlinearity in one C pass per chunk.
+            out = flat.new_empty(b, w.shape[0], *flat.shape[2:])
+            for s in range(0, b, chunk):
+                q, k = _PointLinAct._qk(flat[s : s + chunk], w, w_dir, None if bias is None else bias[s : s + chunk])
+                if fewcol.vn_activation(q, k, act, NORM_EPS, out=out[s : s + chunk]) is None:
+                    torch.addcmul(q, _vn_coefficient(q, k, act), k, out=out[s : s + chunk])
+            return out.view(b, -1, *y.shape[2:]), out.mean(-1)
+        out, pooled = _PointLinAct.apply(flat, w, w_dir, bias, act, chunk)
     return out.view(b, -1, *y.shape[2:]), pooled
 
 
