@@ -65,12 +65,14 @@ def main() -> None:
 
         for part in ("_encode", "_prepare_sampling", "_predict_noise"):
             setattr(policy, part, timed(getattr(policy, part), part))
-        if args.fewcol:
-            def kernel_timed(p, x, y, n_panels, k, n, o):
-                start = time.perf_counter()
-                kernel(p, x, y, n_panels, k, n, o)
-                spent[f"kernel, {n} columns"] += time.perf_counter() - start
-            fewcol._state["lib"] = kernel_timed
+        if args.fewcol:  # fewcol._state["lib"]: {panel rows: the C product for that panel shape}
+            def kernel_timed(fn):
+                def call(p, x, y, n_panels, k, n, o):
+                    start = time.perf_counter()
+                    fn(p, x, y, n_panels, k, n, o)
+                    spent[f"kernel, {n} columns"] += time.perf_counter() - start
+                return call
+            fewcol._state["lib"] = {rows: kernel_timed(fn) for rows, fn in kernel.items()}
         with torch.no_grad():
             for _ in range(2):  # warm-up: packing, first-touch pages
                 policy.predict_action_chunk(obs, initial_noise=noise)

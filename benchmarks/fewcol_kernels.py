@@ -29,6 +29,9 @@ def main() -> None:
     ap.add_argument("--prefetch", type=int, nargs="+", metavar="FLOATS",
                     help="instead: compare builds of the kernel with these software-prefetch distances "
                          "(floats ahead; 0 = none) on the same weights, round by round")
+    ap.add_argument("--panels", action="store_true",
+                    help="instead: compare the 8-row and the 16-row panel shapes (fewcol.NARROW, fewcol.WIDE) on the "
+                         "same weights, round by round")
     ap.add_argument("--out", help="also write the markdown table to this file")
     args = ap.parse_args()
 
@@ -50,8 +53,8 @@ def main() -> None:
     del buf
 
     gen = torch.Generator().manual_seed(0)
-    if args.prefetch:
-        table = _prefetch_table(args, bandwidth, gen)
+    if args.prefetch or args.panels:
+        table = _variants_table(args, bandwidth, gen)
         publish_table(table, args.out, "fewcol_kernels.py")
         return
     rows = []
@@ -79,9 +82,10 @@ def main() -> None:
     publish_table(header + "\n" + "\n".join(rows), args.out, "fewcol_kernels.py")
 
 
-def _prefetch_table(args, bandwidth: float, gen) -> str:
-    """Weight traffic (GB/s) of kernel builds that differ only in their prefetch distance, each
-    round running every build once over the same packed weights (so drift hits them alike)."""
+def _variants_table(args, bandwidth: float, gen) -> str:
+    """Weight traffic (GB/s) of kernel variants on the same weights, each round running every
+    variant once (so drift hits them alike): builds that differ only in their prefetch distance
+    (``--prefetch``), or the two panel shapes of one build (``--panels``)."""
     import statistics
     import time
 
@@ -89,29 +93,38 @@ def _prefetch_table(args, bandwidth: float, gen) -> str:
 
     from equibot.nn import fewcol
 
-    builds = {d: fewcol._compile(fewcol._kernel_source(d)).equibot_fewcol_matmul for d in args.prefetch}
+    if args.panels:
+        lib = fewcol._compile()
+        variants = {f"{rows}-row panels": (lib, lambda n, rows=rows: rows) for rows, _, _ in (fewcol.NARROW, fewcol.WIDE)}
+    else:
+        variants = {(f"prefetch {d} floats" if d else "no prefetch"): (fewcol._compile(fewcol._kernel_source(d)), fewcol._panel_rows)
+                    for d in args.prefetch}
     rows = []
     for shape in args.shapes:
         o, k = (int(v) for v in shape.lower().split("x"))
         count = max(1, round(args.weights_mb * 1e6 / (o * k * 4)))
-        panels = [fewcol._pack(torch.randn(o, k, generator=gen)) for _ in range(count)]
+        weights = [torch.randn(o, k, generator=gen) for _ in range(count)]
         for n in args.columns:
             x, y = torch.randn(k, n, generator=gen), torch.empty(o, n)
-            rates = {d: [] for d in builds}
+            runs = []
+            for lib, panel_rows in variants.values():
+                height = panel_rows(n)
+                runs.append((getattr(lib, f"equibot_fewcol_matmul{height}"), [fewcol._pack(w, height) for w in weights], []))
             for _ in range(args.repeats):
-                for d, fn in builds.items():
+                for fn, panels, rates in runs:
                     start = time.perf_counter()
                     for p in panels:
                         fn(p.data_ptr(), x.data_ptr(), y.data_ptr(), p.shape[0], k, n, o)
-                    rates[d].append(count * o * k * 4 / (time.perf_counter() - start) / 1e9)
-            cells = " | ".join(f"{statistics.median(r):.1f}" for r in rates.values())
+                    rates.append(count * o * k * 4 / (time.perf_counter() - start) / 1e9)
+            cells = " | ".join(f"{statistics.median(rates):.1f}" for _, _, rates in runs)
             rows.append(f"| {o} x {k} | {n} | {cells} |")
-        panels.clear()
-    names = " | ".join(f"prefetch {d} floats" if d else "no prefetch" for d in builds)
+            runs.clear()
+        weights.clear()
+    names = " | ".join(variants)
     return (f"Conditions: {cpu_description()}, one thread, fp32, about {args.weights_mb:.0f} MB of distinct weights per shape, "
-            f"medians of {args.repeats} rounds (each build once per round), {date.today()}.\n\n"
+            f"medians of {args.repeats} rounds (each variant once per round), {date.today()}.\n\n"
             f"Streaming read bandwidth (sum over a 1 GiB buffer): {bandwidth:.1f} GB/s. Weight traffic in GB/s:\n\n"
-            f"| weight O x K | columns n | {names} |\n|---|---:|" + "---:|" * len(builds) + "\n" + "\n".join(rows))
+            f"| weight O x K | columns n | {names} |\n|---|---:|" + "---:|" * len(variants) + "\n" + "\n".join(rows))
 
 
 if __name__ == "__main__":

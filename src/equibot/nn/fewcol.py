@@ -7,6 +7,8 @@ bandwidth (``benchmarks/latency_floor.py``, ``benchmarks/fewcol_kernels.py``). T
 small AVX2/FMA kernel that streams a panel-packed copy of W: ``P [ceil(O/8), K, 8]`` (eight rows of
 W, k-major), up to twelve columns of X per pass, so that each k costs one 8-row load, one
 broadcast of X[k, j] and one FMA per column, with a software prefetch a little ahead of the loads.
+Products with more than twelve columns, which are bound by their FMAs rather than by memory, use
+16-row panels and six columns per pass instead (fewer loads per FMA; see :data:`WIDE`).
 
 Once the products are fast, the rest of a denoising step is dozens of small torch operations per
 layer (the strided copy of im2col, the xyz-axis slices and broadcasts of the VN nonlinearity, the
@@ -53,13 +55,14 @@ MAX_COLUMNS = 32
 # Small weights stay in cache between steps; packing them gains nothing.
 MIN_WEIGHT_ELEMS = 1 << 16
 
-ROWS = 8  # rows of W per packed panel: one 8-float vector per k
-COLS = 12  # columns per pass: 12 accumulators + the weight vector + a broadcast fit AVX2's 16 registers
-# k per block when n > COLS, so that a panel block of 8 KB stays in L1 across the column passes
-# (a small gain: 3.7 -> 3.9 GB/s at 24 columns, measured in one process beside a training run).
-# Panels of 24 rows with 4 columns per pass (3 loads + 4 broadcasts per 12 FMAs instead of 1 + 12)
-# were faster on isolated products from 36 columns on, but made no difference to a DDIM-8 chunk.
-K_BLOCK = 256
+# Two panel shapes, by column count. Up to 12 columns: panels of 8 rows (one 256-bit vector per k)
+# and all columns in one pass, so W is read from memory once and the product is bandwidth-bound.
+# More columns: panels of 16 rows, 6 columns per pass over k-blocks that stay in L1 (2 loads and
+# 6 broadcasts per 12 FMAs instead of 1 and 12), since such products are bound by their FMAs and
+# load ports. Each shape: (rows, columns per pass, k per block when there are several passes).
+# 12 accumulators + the weight vector(s) + a broadcast fit AVX2's 16 registers.
+NARROW = (8, 12, 256)
+WIDE = (16, 6, 128)
 # Software prefetch of the panel this many floats (3 KB) ahead of the loads. A single core's
 # hardware prefetcher does not keep enough reads in flight for a stream consumed this slowly
 # (12 FMAs per 32 bytes): at 12 columns 7.3-7.9 -> 10.7-11.2 GB/s; 768 was the best of
@@ -67,46 +70,54 @@ K_BLOCK = 256
 PREFETCH_FLOATS = 768
 
 
-def _panel_function(nb: int, prefetch: int = PREFETCH_FLOATS) -> str:
-    """C for columns j0..j0+nb-1 of Y = W X on k0..k1-1 of one panel p [K, 8] (rows 8b..8b+7 of
-    W), into y [n, 8], adding to y's values when ``add`` is set. Per k: one load of the panel, nb
-    broadcasts of X[k, j], nb FMAs.
+def _panel_function(rows: int, nb: int, prefetch: int = PREFETCH_FLOATS) -> str:
+    """C for columns j0..j0+nb-1 of Y = W X on k0..k1-1 of one panel p [K, rows] (``rows``
+    consecutive rows of W), into y [n, rows], adding to y's values when ``add`` is set. Per k:
+    rows/8 vector loads of the panel, nb broadcasts of X[k, j], rows/8 · nb FMAs.
 
     The accumulators are spelled out as named variables: with an array, gcc keeps them in memory
     and stores all of them on every k, which makes the loop store-bound (2.5x slower here).
     """
-    acc = [f"a{j}" for j in range(nb)]
+    vecs = rows // 8
+    acc = {(r, j): f"a{r}_{j}" for r in range(vecs) for j in range(nb)}
+    # one prefetch per 64-byte line of the panel that a k consumes (at least one per k)
+    prefetches = [f"    _mm_prefetch((const char*)(p + k * {rows} + {prefetch + 16 * i}), _MM_HINT_T0);"
+                  for i in range(-(-rows // 16))] if prefetch else []
     return "\n".join([
-        f"static void panel{nb}(const float* p, const float* x, int64_t k0, int64_t k1, int64_t n, int64_t j0, float* y, int add) {{",
-        *[f"  __m256 {a} = add ? _mm256_loadu_ps(y + (j0 + {j}) * {ROWS}) : _mm256_setzero_ps();" for j, a in enumerate(acc)],
+        f"static void panel{rows}_{nb}(const float* p, const float* x, int64_t k0, int64_t k1, int64_t n, int64_t j0, float* y, int add) {{",
+        *[f"  __m256 {a} = add ? _mm256_loadu_ps(y + (j0 + {j}) * {rows} + {8 * r}) : _mm256_setzero_ps();"
+          for (r, j), a in acc.items()],
         "  for (int64_t k = k0; k < k1; ++k) {",
-        *([f"    _mm_prefetch((const char*)(p + k * {ROWS} + {prefetch}), _MM_HINT_T0);"] if prefetch else []),
-        f"    const __m256 w = _mm256_loadu_ps(p + k * {ROWS});",
+        *prefetches,
+        *[f"    const __m256 w{r} = _mm256_loadu_ps(p + k * {rows} + {8 * r});" for r in range(vecs)],
         "    const float* xk = x + k * n + j0;",
-        *[f"    {a} = _mm256_fmadd_ps(w, _mm256_broadcast_ss(xk + {j}), {a});" for j, a in enumerate(acc)],
+        *[line for j in range(nb) for line in (
+            f"    const __m256 x{j} = _mm256_broadcast_ss(xk + {j});",
+            *[f"    {acc[r, j]} = _mm256_fmadd_ps(w{r}, x{j}, {acc[r, j]});" for r in range(vecs)])],
         "  }",
-        *[f"  _mm256_storeu_ps(y + (j0 + {j}) * {ROWS}, {a});" for j, a in enumerate(acc)],
+        *[f"  _mm256_storeu_ps(y + (j0 + {j}) * {rows} + {8 * r}, {a});" for (r, j), a in acc.items()],
         "}",
     ])
 
 
-def _matmul_function(prefetch: int = PREFETCH_FLOATS) -> str:
-    """C of ``equibot_fewcol_matmul``: P [np, K, 8] (contiguous), X [K, n] (contiguous) -> Y [O, n]
-    (contiguous, O <= np·8). Each panel's 8 x n block is accumulated in a local buffer, then
-    written to its rows of Y."""
+def _matmul_function(shape: tuple[int, int, int], prefetch: int = PREFETCH_FLOATS) -> str:
+    """C of ``equibot_fewcol_matmul{rows}``: P [np, K, rows] (contiguous), X [K, n] (contiguous) ->
+    Y [O, n] (contiguous, O <= np·rows). Each panel's rows x n block is accumulated in a local
+    buffer, then written to its rows of Y."""
+    rows, cols, k_block = shape
     return "\n".join([
-        *[_panel_function(nb, prefetch) for nb in range(1, COLS + 1)],
-        f"static const panel_fn PANELS[{COLS + 1}] = {{0, " + ", ".join(f"panel{nb}" for nb in range(1, COLS + 1)) + "};",
-        "void equibot_fewcol_matmul(const float* P, const float* X, float* Y, int64_t np, int64_t K, int64_t n, int64_t O) {",
-        f"  float acc[n * {ROWS}];",
-        f"  const int64_t kb = n > {COLS} ? {K_BLOCK} : K;",
+        *[_panel_function(rows, nb, prefetch) for nb in range(1, cols + 1)],
+        f"static const panel_fn PANELS{rows}[{cols + 1}] = {{0, " + ", ".join(f"panel{rows}_{nb}" for nb in range(1, cols + 1)) + "};",
+        f"void equibot_fewcol_matmul{rows}(const float* P, const float* X, float* Y, int64_t np, int64_t K, int64_t n, int64_t O) {{",
+        f"  float acc[n * {rows}];",
+        f"  const int64_t kb = n > {cols} ? {k_block} : K;",
         "  for (int64_t b = 0; b < np; ++b) {",
         "    for (int64_t k0 = 0; k0 < K; k0 += kb)",
-        f"      for (int64_t j0 = 0; j0 < n; j0 += {COLS})",
-        f"        PANELS[n - j0 < {COLS} ? n - j0 : {COLS}](P + b * K * {ROWS}, X, k0, k0 + kb < K ? k0 + kb : K, n, j0, acc, k0 > 0);",
-        f"    const int64_t m = O - b * {ROWS} < {ROWS} ? O - b * {ROWS} : {ROWS};",
+        f"      for (int64_t j0 = 0; j0 < n; j0 += {cols})",
+        f"        PANELS{rows}[n - j0 < {cols} ? n - j0 : {cols}](P + b * K * {rows}, X, k0, k0 + kb < K ? k0 + kb : K, n, j0, acc, k0 > 0);",
+        f"    const int64_t m = O - b * {rows} < {rows} ? O - b * {rows} : {rows};",
         "    for (int64_t r = 0; r < m; ++r)",
-        f"      for (int64_t j = 0; j < n; ++j) Y[(b * {ROWS} + r) * n + j] = acc[j * {ROWS} + r];",
+        f"      for (int64_t j = 0; j < n; ++j) Y[(b * {rows} + r) * n + j] = acc[j * {rows} + r];",
         "  }",
         "}",
     ])
@@ -118,7 +129,8 @@ def _kernel_source(prefetch: int = PREFETCH_FLOATS) -> str:
         "#include <immintrin.h>",
         "#include <stdint.h>",
         "typedef void (*panel_fn)(const float*, const float*, int64_t, int64_t, int64_t, int64_t, float*, int);",
-        _matmul_function(prefetch),
+        _matmul_function(NARROW, prefetch),
+        _matmul_function(WIDE, prefetch),
         "",
         (Path(__file__).parent / "fewcol_helpers.c").read_text(),
     ])
@@ -156,7 +168,8 @@ def _compile(source: str = _SOURCE) -> ctypes.CDLL:
             os.replace(lib, path)  # atomic: a concurrent or interrupted build never leaves half a library
     lib = ctypes.CDLL(str(path))
     ptr, i64 = ctypes.c_void_p, ctypes.c_int64
-    for name, argtypes in (("equibot_fewcol_matmul", [ptr] * 3 + [i64] * 4),
+    for name, argtypes in ((f"equibot_fewcol_matmul{NARROW[0]}", [ptr] * 3 + [i64] * 4),
+                           (f"equibot_fewcol_matmul{WIDE[0]}", [ptr] * 3 + [i64] * 4),
                            ("equibot_im2col", [ptr] * 2 + [i64] * 11),
                            ("equibot_knn", [ptr] * 2 + [i64] * 3 + [ptr]),
                            ("equibot_im2col_taps", [ptr] * 2 + [i64] * 5),
@@ -173,7 +186,7 @@ def _build():
             lib = _compile()
             _state["im2col"], _state["vn_act"], _state["knn"] = lib.equibot_im2col, lib.equibot_vn_act, lib.equibot_knn
             _state["im2col_taps"] = lib.equibot_im2col_taps
-            _state["lib"] = lib.equibot_fewcol_matmul
+            _state["lib"] = {rows: getattr(lib, f"equibot_fewcol_matmul{rows}") for rows, _, _ in (NARROW, WIDE)}
         except (OSError, RuntimeError) as e:  # no compiler, no AVX2 support in the toolchain, ...
             _state["error"] = f"{type(e).__name__}: {e}"
     return _state["lib"]
@@ -238,24 +251,38 @@ def eligible(weight: torch.Tensor, x: torch.Tensor) -> bool:
     return _eligible(weight, x) is not None
 
 
-def _pack(weight: torch.Tensor) -> torch.Tensor:
-    """W [O, K] or [O, K1, K2] (any strides; K = K1·K2, row-major) -> P [ceil(O/ROWS), K, ROWS], rows past O zero."""
+def _pack(weight: torch.Tensor, rows: int) -> torch.Tensor:
+    """W [O, K] or [O, K1, K2] (any strides; K = K1·K2, row-major) -> P [ceil(O/rows), K, rows], rows past O zero."""
     o = weight.shape[0]
     flat = weight.reshape(o, -1)
     k = flat.shape[1]
-    padded = weight.new_zeros(-(-o // ROWS) * ROWS, k)
+    padded = weight.new_zeros(-(-o // rows) * rows, k)
     padded[:o] = flat
-    return padded.view(-1, ROWS, k).transpose(1, 2).contiguous()
+    return padded.view(-1, rows, k).transpose(1, 2).contiguous()
 
 
-def _panels(param: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
-    view = (tuple(weight.shape), weight.stride(), weight.storage_offset())
+def _panel_rows(n: int) -> int:
+    """Panel height for a product with n columns (:data:`NARROW` or :data:`WIDE`)."""
+    return NARROW[0] if n <= NARROW[1] else WIDE[0]
+
+
+def _run(param: torch.Tensor, weight: torch.Tensor, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """y [O, n] = weight [O, K] (or a 3-D view, K = K1·K2) @ x [K, n] (contiguous) on the kernel."""
+    k, n = x.shape
+    rows = _panel_rows(n)
+    panels = _panels(param, weight, rows)
+    _state["lib"][rows](panels.data_ptr(), x.data_ptr(), y.data_ptr(), panels.shape[0], k, n, weight.shape[0])
+    return y
+
+
+def _panels(param: torch.Tensor, weight: torch.Tensor, rows: int) -> torch.Tensor:
+    view = (tuple(weight.shape), weight.stride(), weight.storage_offset(), rows)
     entries = _packed.get(param)
     if entries is None:
         entries = _packed[param] = {}
     hit = entries.get(view)
     if hit is None or hit[0] != param._version:
-        hit = entries[view] = (param._version, _pack(weight.detach()))
+        hit = entries[view] = (param._version, _pack(weight.detach(), rows))
     return hit[1]
 
 
@@ -265,11 +292,7 @@ def matmul(weight: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     if param is None:
         return weight @ x
     x = x.contiguous()
-    k, n = x.shape
-    panels = _panels(param, weight)
-    y = x.new_empty(weight.shape[0], n)
-    _state["lib"](panels.data_ptr(), x.data_ptr(), y.data_ptr(), panels.shape[0], k, n, weight.shape[0])
-    return y
+    return _run(param, weight, x, x.new_empty(weight.shape[0], x.shape[1]))
 
 
 def conv1d_same(x: torch.Tensor, weight: torch.Tensor, pad: int) -> torch.Tensor | None:
@@ -292,10 +315,7 @@ def conv1d_same(x: torch.Tensor, weight: torch.Tensor, pad: int) -> torch.Tensor
     cols = x.new_empty(k * c, n)
     _state["im2col_taps"](xc.data_ptr(), cols.data_ptr(), c, n, length, k, pad)
     taps = weight.permute(0, 2, 1)  # [O, k, C]: row-major, column j·C + c, like cols
-    panels = _panels(param, taps)
-    y = x.new_empty(o, n)
-    _state["lib"](panels.data_ptr(), cols.data_ptr(), y.data_ptr(), panels.shape[0], k * c, n, o)
-    return y.view(1, o, d, length)
+    return _run(param, taps, cols, x.new_empty(o, n)).view(1, o, d, length)
 
 
 def linear(layer: torch.nn.Linear, s: torch.Tensor) -> torch.Tensor:
