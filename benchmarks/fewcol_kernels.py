@@ -30,8 +30,8 @@ def main() -> None:
                     help="instead: compare builds of the kernel with these software-prefetch distances "
                          "(floats ahead; 0 = none) on the same weights, round by round")
     ap.add_argument("--panels", action="store_true",
-                    help="instead: compare the 8-row and the 16-row panel shapes (fewcol.NARROW, fewcol.WIDE) on the "
-                         "same weights, round by round")
+                    help="instead: compare the narrow kernel with the row-broadcast kernel (fewcol.NARROW, "
+                         "fewcol.WIDE_VECS) on the same weights, round by round")
     ap.add_argument("--out", help="also write the markdown table to this file")
     args = ap.parse_args()
 
@@ -85,7 +85,7 @@ def main() -> None:
 def _variants_table(args, bandwidth: float, gen) -> str:
     """Weight traffic (GB/s) of kernel variants on the same weights, each round running every
     variant once (so drift hits them alike): builds that differ only in their prefetch distance
-    (``--prefetch``), or the two panel shapes of one build (``--panels``)."""
+    (``--prefetch``), or the two product kernels of one build (``--panels``)."""
     import statistics
     import time
 
@@ -95,7 +95,8 @@ def _variants_table(args, bandwidth: float, gen) -> str:
 
     if args.panels:
         lib = fewcol._compile()
-        variants = {f"{rows}-row panels": (lib, lambda n, rows=rows: rows) for rows, _, _ in (fewcol.NARROW, fewcol.WIDE)}
+        variants = {"narrow kernel (8-row panels)": (lib, lambda n: fewcol.NARROW[0]),
+                    "row-broadcast kernel (what n > 12 uses)": (lib, fewcol._panel_rows)}
     else:
         variants = {(f"prefetch {d} floats" if d else "no prefetch"): (fewcol._compile(fewcol._kernel_source(d)), fewcol._panel_rows)
                     for d in args.prefetch}

@@ -7,8 +7,8 @@ bandwidth (``benchmarks/latency_floor.py``, ``benchmarks/fewcol_kernels.py``). T
 small AVX2/FMA kernel that streams a panel-packed copy of W: ``P [ceil(O/8), K, 8]`` (eight rows of
 W, k-major), up to twelve columns of X per pass, so that each k costs one 8-row load, one
 broadcast of X[k, j] and one FMA per column, with a software prefetch a little ahead of the loads.
-Products with more than twelve columns, which are bound by their FMAs rather than by memory, use
-16-row panels and six columns per pass instead (fewer loads per FMA; see :data:`WIDE`).
+Products with more than twelve columns, which are bound by their loads and FMAs rather than by
+memory, use a row-broadcast kernel instead (fewer loads per FMA; see :data:`WIDE_VECS`).
 
 Once the products are fast, the rest of a denoising step is dozens of small torch operations per
 layer (the strided copy of im2col, the xyz-axis slices and broadcasts of the VN nonlinearity, the
@@ -55,14 +55,15 @@ MAX_COLUMNS = 32
 # Small weights stay in cache between steps; packing them gains nothing.
 MIN_WEIGHT_ELEMS = 1 << 16
 
-# Two panel shapes, by column count. Up to 12 columns: panels of 8 rows (one 256-bit vector per k)
-# and all columns in one pass, so W is read from memory once and the product is bandwidth-bound.
-# More columns: panels of 16 rows, 6 columns per pass over k-blocks that stay in L1 (2 loads and
-# 6 broadcasts per 12 FMAs instead of 1 and 12), since such products are bound by their FMAs and
-# load ports. Each shape: (rows, columns per pass, k per block when there are several passes).
-# 12 accumulators + the weight vector(s) + a broadcast fit AVX2's 16 registers.
+# Two kernels, by column count. Up to 12 columns: panels of 8 rows (one 256-bit vector of W per
+# k) and all columns in one pass, so W is read from memory once; the accumulators are columns of
+# Y. More columns, where the product is bound by its loads and FMAs rather than by memory: the
+# row-broadcast kernel (:func:`_row_broadcast_function`), whose accumulators are rows of Y: per k
+# it loads X[k, :] as ceil(n/8) vectors and broadcasts one weight per panel row (12 // ceil(n/8)
+# rows), so fewer loads per FMA, again in one pass over W.
+# NARROW: (rows, columns per pass, k per block when there are several passes).
 NARROW = (8, 12, 256)
-WIDE = (16, 6, 128)
+WIDE_VECS = (2, 3, 4)  # row-broadcast kernels for 9..16, 17..24 and 25..32 columns: 6, 4 and 3 rows
 # Software prefetch of the panel this many floats (3 KB) ahead of the loads. A single core's
 # hardware prefetcher does not keep enough reads in flight for a stream consumed this slowly
 # (12 FMAs per 32 bytes): at 12 columns 7.3-7.9 -> 10.7-11.2 GB/s; 768 was the best of
@@ -123,6 +124,45 @@ def _matmul_function(shape: tuple[int, int, int], prefetch: int = PREFETCH_FLOAT
     ])
 
 
+def _row_broadcast_function(vecs: int, prefetch: int = PREFETCH_FLOATS) -> str:
+    """C of ``equibot_fewcol_matmul{rows}`` for 8·(vecs-1) < n <= 8·vecs columns, rows = 12 // vecs:
+    P [np, K, rows] (contiguous), X [K, n] (contiguous) -> Y [O, n] (contiguous, O <= np·rows).
+
+    The mirror image of the narrow kernel: per k, ``vecs`` vector loads of the row X[k, :] (the
+    last one masked to n), one broadcast of W[o, k] per panel row and rows·vecs FMAs, all columns
+    in one pass over W; the accumulators are rows of Y and are stored straight into it. With 24
+    columns that is 7 loads per 12 FMAs, against 13 for the narrow kernel.
+    """
+    rows = 12 // vecs
+    acc = {(r, v): f"a{r}_{v}" for r in range(rows) for v in range(vecs)}
+    last = vecs - 1
+    return "\n".join([
+        f"static void rb{rows}(const float* p, const float* x, int64_t K, int64_t n, float* y, int64_t m, __m256i mask) {{",
+        *[f"  __m256 {a} = _mm256_setzero_ps();" for a in acc.values()],
+        "  for (int64_t k = 0; k < K; ++k) {",
+        *([f"    _mm_prefetch((const char*)(p + k * {rows} + {prefetch}), _MM_HINT_T0);"] if prefetch else []),
+        "    const float* xk = x + k * n;",
+        *[f"    const __m256 x{v} = _mm256_loadu_ps(xk + {8 * v});" for v in range(last)],
+        f"    const __m256 x{last} = _mm256_maskload_ps(xk + {8 * last}, mask);",
+        *[line for r in range(rows) for line in (
+            f"    const __m256 w{r} = _mm256_broadcast_ss(p + k * {rows} + {r});",
+            *[f"    {acc[r, v]} = _mm256_fmadd_ps(w{r}, x{v}, {acc[r, v]});" for v in range(vecs)])],
+        "  }",
+        *[line for r in range(rows) for line in (
+            f"  if ({r} < m) {{",
+            *[f"    _mm256_storeu_ps(y + {r} * n + {8 * v}, {acc[r, v]});" for v in range(last)],
+            f"    _mm256_maskstore_ps(y + {r} * n + {8 * last}, mask, {acc[r, last]});",
+            "  }")],
+        "}",
+        f"void equibot_fewcol_matmul{rows}(const float* P, const float* X, float* Y, int64_t np, int64_t K, int64_t n, int64_t O) {{",
+        "  static const int32_t bits[16] = {-1, -1, -1, -1, -1, -1, -1, -1, 0, 0, 0, 0, 0, 0, 0, 0};",
+        f"  const __m256i mask = _mm256_loadu_si256((const __m256i*)(bits + 8 - (n - {8 * last})));",
+        "  for (int64_t b = 0; b < np; ++b)",
+        f"    rb{rows}(P + b * K * {rows}, X, K, n, Y + b * {rows} * n, O - b * {rows}, mask);",
+        "}",
+    ])
+
+
 def _kernel_source(prefetch: int = PREFETCH_FLOATS) -> str:
     """The C source of the library: the generated product kernel, then ``fewcol_helpers.c``."""
     return "\n".join([
@@ -130,12 +170,13 @@ def _kernel_source(prefetch: int = PREFETCH_FLOATS) -> str:
         "#include <stdint.h>",
         "typedef void (*panel_fn)(const float*, const float*, int64_t, int64_t, int64_t, int64_t, float*, int);",
         _matmul_function(NARROW, prefetch),
-        _matmul_function(WIDE, prefetch),
+        *[_row_broadcast_function(vecs, prefetch) for vecs in WIDE_VECS],
         "",
         (Path(__file__).parent / "fewcol_helpers.c").read_text(),
     ])
 
 
+_ALL_ROWS = (NARROW[0], *(12 // v for v in WIDE_VECS))
 _SOURCE = _kernel_source()
 _CFLAGS = ["-O3", "-mavx2", "-mfma", "-shared", "-fPIC", "-lm"]
 
@@ -168,8 +209,7 @@ def _compile(source: str = _SOURCE) -> ctypes.CDLL:
             os.replace(lib, path)  # atomic: a concurrent or interrupted build never leaves half a library
     lib = ctypes.CDLL(str(path))
     ptr, i64 = ctypes.c_void_p, ctypes.c_int64
-    for name, argtypes in ((f"equibot_fewcol_matmul{NARROW[0]}", [ptr] * 3 + [i64] * 4),
-                           (f"equibot_fewcol_matmul{WIDE[0]}", [ptr] * 3 + [i64] * 4),
+    for name, argtypes in (*((f"equibot_fewcol_matmul{rows}", [ptr] * 3 + [i64] * 4) for rows in _ALL_ROWS),
                            ("equibot_im2col", [ptr] * 2 + [i64] * 11),
                            ("equibot_knn", [ptr] * 2 + [i64] * 3 + [ptr]),
                            ("equibot_im2col_taps", [ptr] * 2 + [i64] * 5),
@@ -186,7 +226,7 @@ def _build():
             lib = _compile()
             _state["im2col"], _state["vn_act"], _state["knn"] = lib.equibot_im2col, lib.equibot_vn_act, lib.equibot_knn
             _state["im2col_taps"] = lib.equibot_im2col_taps
-            _state["lib"] = {rows: getattr(lib, f"equibot_fewcol_matmul{rows}") for rows, _, _ in (NARROW, WIDE)}
+            _state["lib"] = {rows: getattr(lib, f"equibot_fewcol_matmul{rows}") for rows in _ALL_ROWS}
         except (OSError, RuntimeError) as e:  # no compiler, no AVX2 support in the toolchain, ...
             _state["error"] = f"{type(e).__name__}: {e}"
     return _state["lib"]
@@ -262,8 +302,9 @@ def _pack(weight: torch.Tensor, rows: int) -> torch.Tensor:
 
 
 def _panel_rows(n: int) -> int:
-    """Panel height for a product with n columns (:data:`NARROW` or :data:`WIDE`)."""
-    return NARROW[0] if n <= NARROW[1] else WIDE[0]
+    """Panel height for a product with n columns: :data:`NARROW`'s up to 12 columns, else the
+    row-broadcast kernel's 12 // ceil(n / 8) (see :data:`WIDE_VECS`)."""
+    return NARROW[0] if n <= NARROW[1] else 12 // -(-n // 8)
 
 
 def _run(param: torch.Tensor, weight: torch.Tensor, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
