@@ -20,7 +20,7 @@ from _common import cpu_description, median_time, publish_table
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--columns", type=int, nargs="+", default=[3, 12, 24, 36, 48])
+    ap.add_argument("--columns", type=int, nargs="+", default=[3, 12, 16, 24, 32, 48])
     ap.add_argument("--shapes", nargs="+", default=["1024x3072", "2048x2048", "512x1536"], metavar="OxK",
                     help="weight shapes (default: a 1024 -> 1024 kernel-3 convolution, a FiLM layer of the 1024 level, "
                          "a 512 -> 512 convolution)")
@@ -44,9 +44,9 @@ def main() -> None:
         fewcol.enable()
     except RuntimeError as e:
         raise SystemExit(str(e))
-    # Measure the kernel at every requested width, also above the limit the layers use
-    # (fewcol.MAX_COLUMNS), which is where this table says the kernel stops winning.
-    policy_limit, fewcol.MAX_COLUMNS = fewcol.MAX_COLUMNS, max(fewcol.MAX_COLUMNS, *args.columns)
+    # Measure the kernels at every width they are built for (fewcol.KERNEL_COLUMNS), also above the
+    # limit the layers use (fewcol.MAX_COLUMNS); wider products have torch's column only.
+    policy_limit, fewcol.MAX_COLUMNS = fewcol.MAX_COLUMNS, fewcol.KERNEL_COLUMNS
 
     buf = torch.ones(2**28)  # 1 GiB
     bandwidth = buf.numel() * 4 / median_time(buf.sum, args.repeats, warmup=1) / 1e9
@@ -70,13 +70,18 @@ def main() -> None:
                 error = float((fewcol.matmul(weights[0], x) - exact).norm() / exact.norm())
                 rates = {}
                 for name, f in (("torch", lambda w: w @ x), ("kernel", lambda w: fewcol.matmul(w, x))):
+                    if name == "kernel" and not fewcol.eligible(weights[0], x):
+                        continue
                     rates[name] = nbytes / median_time(lambda: [f(w) for w in weights], args.repeats, warmup=1) / 1e9
-            rows.append(f"| {o} x {k} | {n} | {rates['torch']:.1f} | {rates['kernel']:.1f} | {rates['kernel'] / rates['torch']:.2f} | {error:.1e} |")
+            if "kernel" in rates:
+                rows.append(f"| {o} x {k} | {n} | {rates['torch']:.1f} | {rates['kernel']:.1f} | {rates['kernel'] / rates['torch']:.2f} | {error:.1e} |")
+            else:
+                rows.append(f"| {o} x {k} | {n} | {rates['torch']:.1f} | – (wider than the kernels) | – | – |")
         weights.clear()  # free this shape's matrices before the next
     header = (f"Conditions: {cpu_description()}, torch {torch.__version__}, one thread, fp32, about {args.weights_mb:.0f} MB "
               f"of distinct weights per shape, medians of {args.repeats} passes over them, {date.today()}.\n\n"
               f"Streaming read bandwidth (sum over a 1 GiB buffer): {bandwidth:.1f} GB/s. The layers send products with at most "
-              f"{policy_limit} columns (`fewcol.MAX_COLUMNS`) to the kernel; wider ones are measured here all the same.\n\n"
+              f"{policy_limit} columns (`fewcol.MAX_COLUMNS`) to the kernels, which are built for at most {fewcol.KERNEL_COLUMNS}.\n\n"
               "| weight O x K | columns n | torch `W @ X` (GB/s) | kernel (GB/s) | kernel / torch | kernel's error vs float64 |\n"
               "|---|---:|---:|---:|---:|---:|")
     publish_table(header + "\n" + "\n".join(rows), args.out, "fewcol_kernels.py")
@@ -96,7 +101,7 @@ def _variants_table(args, bandwidth: float, gen) -> str:
     if args.panels:
         lib = fewcol._compile()
         variants = {"narrow kernel (8-row panels)": (lib, lambda n: fewcol.NARROW[0]),
-                    "row-broadcast kernel (what n > 12 uses)": (lib, fewcol._panel_rows)}
+                    "row-broadcast kernel (what n > 12 uses)": (lib, lambda n: 12 // -(-n // 8))}
     else:
         variants = {(f"prefetch {d} floats" if d else "no prefetch"): (fewcol._compile(fewcol._kernel_source(d)), fewcol._panel_rows)
                     for d in args.prefetch}

@@ -47,6 +47,13 @@ def test_only_eligible_products_use_it(kernel):
         assert fewcol.eligible(w, x)
         assert not fewcol.eligible(w.detach().clone(), x)  # not a parameter: nothing to cache a packed copy on
         assert not fewcol.eligible(w, torch.randn(512, fewcol.MAX_COLUMNS + 1))
+        limit, fewcol.MAX_COLUMNS = fewcol.MAX_COLUMNS, 1000
+        try:  # a raised limit never sends a product wider than the kernels are built for
+            assert fewcol.eligible(w, torch.randn(512, fewcol.KERNEL_COLUMNS))
+            assert not fewcol.eligible(w, torch.randn(512, fewcol.KERNEL_COLUMNS + 1))
+            assert torch.allclose(fewcol.matmul(w, x48 := torch.randn(512, 48)), w @ x48, atol=1e-4)
+        finally:
+            fewcol.MAX_COLUMNS = limit
         assert not fewcol.eligible(w.double(), x.double())
         assert not fewcol.eligible(torch.nn.Parameter(torch.randn(8, 512)), x)  # small: stays in cache anyway
         torch.set_num_threads(2)

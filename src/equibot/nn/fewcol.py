@@ -49,9 +49,11 @@ from torch.utils.weak import WeakIdKeyDictionary
 __all__ = ["enable", "disable", "enabled", "available", "eligible", "matmul", "linear", "im2col", "conv1d_same", "vn_activation", "knn",
            "MAX_COLUMNS", "MIN_WEIGHT_ELEMS"]
 
-# Beyond about 32 columns a product does enough arithmetic per weight that the kernel is bound by
-# its FMAs, and torch's blocked GEMM is as fast or faster (benchmarks/results-fewcol-kernels.md).
+# Beyond about 32 columns a product does enough arithmetic per weight that the kernels are bound by
+# their FMAs, and torch's blocked GEMM is as fast or faster (benchmarks/results-fewcol-kernels.md).
+# A setting, up to KERNEL_COLUMNS (the widest product the kernels are built for).
 MAX_COLUMNS = 32
+KERNEL_COLUMNS = 32
 # Small weights stay in cache between steps; packing them gains nothing.
 MIN_WEIGHT_ELEMS = 1 << 16
 
@@ -64,6 +66,7 @@ MIN_WEIGHT_ELEMS = 1 << 16
 # NARROW: (rows, columns per pass, k per block when there are several passes).
 NARROW = (8, 12, 256)
 WIDE_VECS = (2, 3, 4)  # row-broadcast kernels for 9..16, 17..24 and 25..32 columns: 6, 4 and 3 rows
+assert 8 * max(WIDE_VECS) == 32  # KERNEL_COLUMNS, below
 # Software prefetch of the panel this many floats (3 KB) ahead of the loads. A single core's
 # hardware prefetcher does not keep enough reads in flight for a stream consumed this slowly
 # (12 FMAs per 32 bytes): at 12 columns 7.3-7.9 -> 10.7-11.2 GB/s; 768 was the best of
@@ -279,7 +282,7 @@ def _eligible(weight: torch.Tensor, x: torch.Tensor) -> torch.Tensor | None:
     """The parameter behind ``weight`` if ``weight @ x`` should run on the kernel, else None."""
     if not _state["enabled"] or torch.is_grad_enabled() or torch.compiler.is_compiling() or torch.get_num_threads() != 1:
         return None
-    if weight.dim() != 2 or x.dim() != 2 or x.shape[1] > MAX_COLUMNS or weight.numel() < MIN_WEIGHT_ELEMS:
+    if weight.dim() != 2 or x.dim() != 2 or x.shape[1] > min(MAX_COLUMNS, KERNEL_COLUMNS) or weight.numel() < MIN_WEIGHT_ELEMS:
         return None
     if weight.dtype != torch.float32 or x.dtype != torch.float32 or weight.device.type != "cpu" or x.device.type != "cpu":
         return None
@@ -350,7 +353,7 @@ def conv1d_same(x: torch.Tensor, weight: torch.Tensor, pad: int) -> torch.Tensor
     o, _, k = weight.shape
     n = d * length
     param = _parameter_of(weight)
-    if param is None or n > MAX_COLUMNS or weight.numel() < MIN_WEIGHT_ELEMS:
+    if param is None or n > min(MAX_COLUMNS, KERNEL_COLUMNS) or weight.numel() < MIN_WEIGHT_ELEMS:
         return None
     xc = x[0].contiguous()
     cols = x.new_empty(k * c, n)
