@@ -1,4 +1,4 @@
-"""The opt-in few-column kernel (equibot.nn.fewcol): same products as torch, used only where eligible."""
+"""The opt-in batch-1 CPU kernels (equibot.nn.fewcol): the same products and layer outputs as torch, used only where eligible."""
 
 import pytest
 import torch
