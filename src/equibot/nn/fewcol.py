@@ -63,14 +63,16 @@ MIN_WEIGHT_ELEMS = 1 << 16
 # row-broadcast kernel (:func:`_row_broadcast_function`), whose accumulators are rows of Y: per k
 # it loads X[k, :] as ceil(n/8) vectors and broadcasts one weight per panel row (12 // ceil(n/8)
 # rows), so fewer loads per FMA, again in one pass over W.
-# NARROW: (rows, columns per pass, k per block when there are several passes).
+# NARROW: (rows, columns per pass, k per block when there are several passes). The layers never
+# give it more than 12 columns; the k-blocked multi-pass form serves the comparison of the two
+# kernels at wider products (benchmarks/fewcol_kernels.py --panels).
 NARROW = (8, 12, 256)
 WIDE_VECS = (2, 3, 4)  # row-broadcast kernels for 9..16, 17..24 and 25..32 columns: 6, 4 and 3 rows
 assert 8 * max(WIDE_VECS) == 32  # KERNEL_COLUMNS, below
 # Software prefetch of the panel this many floats (3 KB) ahead of the loads. A single core's
 # hardware prefetcher does not keep enough reads in flight for a stream consumed this slowly
-# (12 FMAs per 32 bytes): at 12 columns 7.3-7.9 -> 10.7-11.2 GB/s; 768 was the best of
-# 0/512/768/1024 over 3 to 24 columns (benchmarks/results-fewcol-prefetch.md). 0 turns it off.
+# (12 FMAs per 32 bytes): at 12 columns 5.9-7.1 -> 7.6-9.4 GB/s; 768 was the best, or within noise
+# of it, of 0/512/768/1024 over 3 to 24 columns (benchmarks/results-fewcol-prefetch.md). 0 turns it off.
 PREFETCH_FLOATS = 768
 
 
