@@ -12,7 +12,7 @@ import torch
 from equibot.nn.pointnet import PointNetEncoder
 from equibot.nn.unet1d import ConditionalUnet1D, SinusoidalPosEmb
 
-KEYS_TSV = Path("/work/shared/reference/reference-checkpoint-keys-dp.tsv")
+KEYS_TSV = Path(__file__).parent / "data" / "reference" / "reference-checkpoint-keys-dp.tsv"
 
 DP_KW = dict(
     input_dim=14,
@@ -35,8 +35,6 @@ def dp_unet() -> ConditionalUnet1D:
 
 
 def reference_shapes(prefix: str) -> dict[str, tuple[int, ...]]:
-    if not KEYS_TSV.exists():
-        pytest.skip(f"reference key list not found: {KEYS_TSV}")
     out = {}
     for line in KEYS_TSV.read_text().splitlines():
         if not line or line.startswith("#"):

@@ -42,15 +42,32 @@ def _equibot(**kw):
     return EquiBotPolicy(cfg).double().eval()
 
 
+@pytest.mark.parametrize("clip", ["per_vector_norm", "none"])
 @pytest.mark.parametrize("scheduler, steps", [("ddim", 8), ("ddpm", 10)])
-def test_equibot_is_sim3_equivariant(sim3, scheduler, steps):
-    policy = _equibot(noise_scheduler=scheduler, num_inference_steps=steps, clip_sample="per_vector_norm")
+def test_equibot_is_sim3_equivariant(sim3, scheduler, steps, clip):
+    policy = _equibot(noise_scheduler=scheduler, num_inference_steps=steps, clip_sample=clip)
     # non-trivial normalisation statistics must not break it
     rng = np.random.default_rng(0)
     pc = rng.normal(size=(20, 48, 3))
     policy.set_normalization_from_data(pc, rng.normal(size=(20, STATE.size)), rng.normal(size=(20, ACTION.size)))
     for seed in range(2):
         assert _transformed_prediction(policy, sim3, seed) <= 1e-6
+
+
+@pytest.mark.parametrize("scheduler, steps", [("ddim", 8), ("ddpm", 10)])
+def test_clipping_is_active_in_these_tests(scheduler, steps):
+    """The equivariance test above exercises the clipping: per-vector-norm clipping changes the
+    chunk, so the test would see a clipping that breaks equivariance."""
+    chunks = {}
+    for clip in ("per_vector_norm", "none"):
+        policy = _equibot(noise_scheduler=scheduler, num_inference_steps=steps, clip_sample=clip)
+        cfg = policy.config
+        gen = torch.Generator().manual_seed(1)
+        shape = (2, cfg.pred_horizon, cfg.action_layout.size)
+        noise = 2.0 * torch.randn(shape, generator=gen, dtype=torch.float64)
+        step_noise = torch.randn((steps, *shape), generator=gen, dtype=torch.float64)
+        chunks[clip] = policy.predict_action_chunk(_obs(cfg), initial_noise=noise, step_noise=step_noise)
+    assert rel_err(chunks["per_vector_norm"], chunks["none"]) > 1e-3
 
 
 def test_equibot_with_per_coordinate_clipping_is_not(sim3):

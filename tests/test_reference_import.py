@@ -1,7 +1,7 @@
 """Importing checkpoints saved by the authors' reference code (``equibot.reference_import``).
 
 Synthetic reference checkpoints are built two ways: at full size from the key lists of real ones
-(``/work/shared/reference/reference-checkpoint-keys-*.tsv``: every key, shape and dtype), and small,
+(``tests/data/reference/reference-checkpoint-keys-*.tsv``: every key, shape and dtype), and small,
 from the state dict of a small freshly initialised model (our modules carry the reference's names).
 The function checks re-state the reference's forward pass (``EquiBotPolicy.forward`` /
 ``EquiBotAgent.update`` / ``DPPolicy.forward`` of yjy0625/equibot, §4.3-4.9 of the reference
@@ -33,7 +33,7 @@ from equibot.reference_import import (
     main_args,
 )
 
-REF_DIR = Path("/work/shared/reference")
+REF_DIR = Path(__file__).parent / "data" / "reference"
 
 
 @pytest.fixture(autouse=True)
@@ -453,8 +453,8 @@ def test_equibot_ddpm_chunk_matches_reference_sampler(equibot_ckpt):
 
 
 def test_equibot_ddim_override(equibot_ckpt):
-    """DDIM-8 by override. Our clipping re-derives ε from the clipped x̂₀, which is diffusers'
-    DDIM with use_clipped_model_output=True (for DDPM the two conventions coincide)."""
+    """DDIM-8 by override, against diffusers' DDIM as the reference configures it (``clip_sample=True``,
+    ``use_clipped_model_output=False``: x̂₀ clipped, the direction term keeps the network's ε)."""
     path, ckpt = equibot_ckpt
     policy, summary = convert_reference_checkpoint(path, noise_scheduler="ddim", num_inference_steps=8)
     assert (summary.config["noise_scheduler"], summary.config["num_inference_steps"]) == ("ddim", 8)
@@ -463,7 +463,7 @@ def test_equibot_ddim_override(equibot_ckpt):
     pc, state, _ = random_obs(dtype=torch.float64, seed=6)
     sched = ref_scheduler(DDIMScheduler, torch.float64)
     with torch.no_grad():
-        a_ref = ref.sample(pc, state, sched, 8, torch.Generator().manual_seed(12), use_clipped_model_output=True)
+        a_ref = ref.sample(pc, state, sched, 8, torch.Generator().manual_seed(12))
         x_T, _ = replay_step_noise(12, 2, [], torch.float64)
         a = policy.predict_action_chunk({"pc": pc, "state": state}, initial_noise=x_T)
     torch.testing.assert_close(a, a_ref, rtol=1e-7, atol=1e-8)

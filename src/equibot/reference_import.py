@@ -76,9 +76,11 @@ DP's normalised inputs are bit-identical to the reference's; EquiBot's agree up 
 the v_max division that cancels is not performed).
 
 Sampling: the default config keeps the reference's DDPM with 100 steps; ``noise_scheduler="ddim"``,
-``num_inference_steps=8`` etc. may be passed as overrides. Our clipping replaces ε by the ε of the
-clipped x̂₀ before the scheduler step; for DDPM this equals diffusers' ``clip_sample=True``; for DDIM
-it equals diffusers' ``use_clipped_model_output=True``.
+``num_inference_steps=8`` etc. may be passed as overrides. ``clip_sample="per_coordinate"`` clips x̂₀
+as diffusers' ``clip_sample=True`` does with either scheduler (for DDIM, the direction term keeps the
+network's ε: ``use_clipped_model_output=False``, diffusers' default and the reference's), so the
+imported policy reproduces the reference's chunks with both samplers
+(``tests/test_reference_fixtures.py`` checks this against fixtures of the authors' code).
 """
 
 from __future__ import annotations

@@ -40,7 +40,13 @@ class PolicyConfig:
         diffusion_step_embed_dim: size of the timestep embedding (None: the conditioning size).
         noise_scheduler: ``"ddpm"`` or ``"ddim"``; num_inference_steps: denoising steps at inference
             (DDPM-100 is the paper's simulation setting, DDIM-8 its real-robot one).
-        clip_sample: ``"none"``, ``"per_coordinate"`` or ``"per_vector_norm"``; clip_sample_range: the limit.
+        clip_sample: how the predicted clean sample x̂₀ is clipped at each denoising step, with
+            either scheduler: ``"none"``; ``"per_coordinate"`` (every coordinate to ±limit, as
+            diffusers' ``clip_sample=True`` and the reference implementation; breaks rotation
+            equivariance); ``"per_vector_norm"`` (each 3-vector shrunk to norm <= limit, scalars
+            clamped; rotation-equivariant). DDPM steps from the clipped x̂₀; DDIM combines the
+            clipped x̂₀ with the network's own ε (diffusers' default); see
+            :mod:`equibot.diffusion`. clip_sample_range: the limit.
     """
 
     state_layout: Layout = field(default_factory=_reference_state)
