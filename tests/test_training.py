@@ -40,13 +40,33 @@ def _trainer(store, run_dir, resume=False, steps=6, compile=False):
     return Trainer(EquiBotPolicy(CFG), ds, tc, run_dir, resume=resume, progress=False)
 
 
+def assert_same_training_state(a: Trainer, b: Trainer) -> None:
+    """Bit for bit: the weights, the EMA weights (what is evaluated), the optimizer's and the LR
+    schedule's state, and the step counters of two trainers."""
+    assert a.step == b.step and a.ema.num_updates == b.ema.num_updates
+    for (k, x), (_, y) in zip(a.policy.state_dict().items(), b.policy.state_dict().items()):
+        assert torch.equal(x, y), f"weights {k}"
+    assert len(a.ema.params) == len(b.ema.params)
+    for i, (x, y) in enumerate(zip(a.ema.params, b.ema.params)):
+        assert torch.equal(x, y), f"EMA weights, parameter {i}"
+    sa, sb = a.optimizer.state_dict(), b.optimizer.state_dict()
+    assert json.loads(json.dumps(sa["param_groups"])) == json.loads(json.dumps(sb["param_groups"]))  # tuples vs lists
+    assert sa["state"].keys() == sb["state"].keys() and sa["state"]
+    for pid in sa["state"]:
+        for key, value in sa["state"][pid].items():
+            assert torch.equal(torch.as_tensor(value), torch.as_tensor(sb["state"][pid][key])), f"optimizer {pid}.{key}"
+    assert a.lr_scheduler.state_dict() == b.lr_scheduler.state_dict()
+
+
 def test_interrupted_run_resumes_exactly(store, tmp_path):
-    full = _trainer(store, tmp_path / "a").train()["losses"]
+    whole = _trainer(store, tmp_path / "a")
+    full = whole.train()["losses"]
     first = _trainer(store, tmp_path / "b").train(stop_after=4)["losses"]
     resumed = _trainer(store, tmp_path / "b", resume=True)
     assert resumed.step == 4
     rest = resumed.train()["losses"]
     assert first + rest == full  # bit-identical losses
+    assert_same_training_state(resumed, whole)
 
 
 class _SignalOnFetch:
@@ -70,7 +90,8 @@ class _SignalOnFetch:
 
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
 def test_stop_signal_finishes_the_step_saves_and_resumes_exactly(store, tmp_path, signum):
-    full = _trainer(store, tmp_path / "a").train()["losses"]
+    whole = _trainer(store, tmp_path / "a")
+    full = whole.train()["losses"]
     before = signal.getsignal(signum)
     trainer = _trainer(store, tmp_path / "b")
     trainer.dataset = _SignalOnFetch(trainer.dataset, signum, at=2 * 8 + 3)  # during step 3's batch (batch 8)
@@ -83,6 +104,7 @@ def test_stop_signal_finishes_the_step_saves_and_resumes_exactly(store, tmp_path
     resumed = _trainer(store, run, resume=True)
     assert resumed.step == 3
     assert out["losses"] + resumed.train()["losses"] == full
+    assert_same_training_state(resumed, whole)
 
 
 def test_training_state_every_n_steps_without_checkpoints(store, tmp_path, monkeypatch):
@@ -141,6 +163,12 @@ def test_horizon_mismatch_is_explained(store, tmp_path):
 
 
 def test_two_processes_equal_one_process_on_the_combined_batch(store, tmp_path):
+    """Two gloo processes, each on its half of the global batch with its gradients averaged, train
+    exactly what one process trains on the whole batch. Checked three ways, each of which a broken
+    data-parallel path fails: the ranks fetch disjoint halves whose concatenation is the single
+    process's batch (every rank on the whole batch fails here), the applied first-step gradient
+    equals the single process's on every rank (no averaging or summing fails here), and the final
+    weights agree."""
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(HERE) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     single = tmp_path / "single.safetensors"
     multi = tmp_path / "multi.safetensors"
@@ -151,6 +179,22 @@ def test_two_processes_equal_one_process_on_the_combined_batch(store, tmp_path):
         check=True, env=env, capture_output=True, text=True,
     )
     assert "world=2" in out.stdout
+    # data: per step, rank 0 fetched the first half of the single process's batch, rank 1 the second
+    fetched_single = json.loads(Path(f"{single}.rank0.json").read_text())
+    fetched = [json.loads(Path(f"{multi}.rank{r}.json").read_text()) for r in (0, 1)]
+    steps, half = 3, 4
+    assert len(fetched_single) == steps * 2 * half and [len(f) for f in fetched] == [steps * half] * 2
+    for s in range(steps):
+        batch = fetched_single[2 * half * s : 2 * half * (s + 1)]
+        assert fetched[0][half * s : half * (s + 1)] + fetched[1][half * s : half * (s + 1)] == batch, f"step {s + 1}"
+    # gradients: averaged over the two halves, on both ranks, equal to the whole batch's
+    g_single = load_file(f"{single}.rank0.grads.safetensors")
+    for r in (0, 1):
+        g = load_file(f"{multi}.rank{r}.grads.safetensors")
+        assert g.keys() == g_single.keys() and g
+        for k in g:
+            assert torch.allclose(g[k], g_single[k], rtol=1e-9, atol=1e-12), (r, k)
+    # weights after three steps
     a, b = load_file(single), load_file(multi)
     assert a.keys() == b.keys()
     for k in a:
