@@ -80,10 +80,16 @@ def test_train_eval_report(demos, tmp_path, method, capsys):
 
 
 def test_bad_input_gets_a_message_not_a_trace(tmp_path, capsys):
+    """A missing store: exit code 2, one line that names the path and how to make it, no traceback."""
+    missing = tmp_path / "missing.zarr"
     with pytest.raises(SystemExit) as e:
-        main(["train", "--task", "pusht", "--method", "dp", "--data", str(tmp_path / "missing.zarr"), "--run", str(tmp_path / "r")])
+        main(["train", "--task", "pusht", "--method", "dp", "--data", str(missing), "--run", str(tmp_path / "r")])
     assert e.value.code == 2
-    assert "equibot train: error" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "equibot train: error" in err and "Traceback" not in err
+    assert str(missing) in err and "does not exist" in err  # names the missing piece
+    assert "equibot demos" in err  # and the fix
+    assert not (tmp_path / "r").exists()  # nothing half-made
 
 
 def test_augmentation_transforms_a_sample_consistently(demos):

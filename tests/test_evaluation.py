@@ -29,9 +29,22 @@ def _short_env(scene=None, render_mode=None):
     return PushTEnv(scene=scene, horizon=HORIZON, render_mode=render_mode)
 
 
+LENIENT_THRESHOLD = 0.03  # the dummy policy below reaches it on some seeds and not on others
+
+
+def _lenient_env(scene=None, render_mode=None):
+    return PushTEnv(scene=scene, horizon=HORIZON, render_mode=render_mode, success_threshold=LENIENT_THRESHOLD)
+
+
 @pytest.fixture(scope="module")
 def task():
     return dataclasses.replace(get_task("pusht"), make_env=_short_env, max_episode_steps=HORIZON)
+
+
+@pytest.fixture(scope="module")
+def lenient_task():
+    """Push T with a success threshold low enough that a random policy succeeds sometimes."""
+    return dataclasses.replace(get_task("pusht"), make_env=_lenient_env, max_episode_steps=HORIZON)
 
 
 class DummyPolicy:
@@ -64,22 +77,27 @@ def _strip(results):
 
 # ------------------------------------------------------------------------------------- rollouts
 @pytest.mark.parametrize("setup", ["original", "RSP"])
-def test_evaluate_fields_determinism_and_workers(task, setup):
+def test_evaluate_fields_determinism_and_workers(lenient_task, setup):
+    """Fields, determinism across worker counts, success = (score >= threshold) on a task where
+    some episodes succeed (and end early) and some do not."""
     policy = DummyPolicy()
-    seeds = [7, 3]
-    r1 = evaluate(policy, task, setup, seeds, num_workers=1, progress=False)
-    r2 = evaluate(policy, task, setup, seeds, num_workers=2, progress=False)
-    r3 = evaluate(policy, task, setup, seeds, num_workers=2, progress=False)
+    seeds = [1, 0, 6, 3]
+    r1 = evaluate(policy, lenient_task, setup, seeds, num_workers=1, progress=False)
+    r2 = evaluate(policy, lenient_task, setup, seeds, num_workers=2, progress=False)
+    r3 = evaluate(policy, lenient_task, setup, seeds, num_workers=2, progress=False)
     assert r1 == r2 == r3
     assert [r["seed"] for r in r1] == seeds
     for r in r1:
         assert set(r) == {"seed", "score", "success", "steps"}
         assert isinstance(r["success"], bool) and isinstance(r["steps"], int)
         assert 0.0 <= r["score"] <= 1.0 and 1 <= r["steps"] <= HORIZON
-        assert r["success"] == (r["score"] >= 0.95)
+        assert r["success"] == (r["score"] >= LENIENT_THRESHOLD)
+        if r["success"]:
+            assert r["steps"] < HORIZON  # success ends the episode
+    assert {r["success"] for r in r1} == {True, False}, [r["score"] for r in r1]
     # the noise streams are per episode: a seed's result does not depend on its batch-mates
-    alone = evaluate(policy, task, setup, [3], num_workers=1, progress=False)
-    assert alone[0] == r1[1]
+    alone = evaluate(policy, lenient_task, setup, [3], num_workers=1, progress=False)
+    assert alone[0] == r1[3]
 
 
 def test_evaluate_score_is_max_score(task):
