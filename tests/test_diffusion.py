@@ -103,6 +103,29 @@ def test_per_vector_norm_clipping_commutes_with_rotation_and_per_coordinate_does
     assert torch.equal(clip_sample(small / small.abs().max() * 0.5, LAYOUT, "per_vector_norm"), small / small.abs().max() * 0.5)
 
 
+def test_per_vector_norm_clipping_shrinks_long_vectors_to_the_limit_keeping_their_direction():
+    x = torch.zeros(1, LAYOUT.size, dtype=torch.float64)
+    x[0, :3] = torch.tensor([3.0, -4.0, 0.0])  # norm 5 -> norm 1.5
+    x[0, 3:6] = torch.tensor([0.3, 0.4, 0.0])  # norm 0.5: unchanged
+    x[0, 6] = -2.5
+    out = clip_sample(x, LAYOUT, "per_vector_norm", limit=1.5)
+    torch.testing.assert_close(out[0, :3], torch.tensor([0.9, -1.2, 0.0], dtype=torch.float64))
+    torch.testing.assert_close(out[0, 3:6], x[0, 3:6])
+    assert out[0, 6] == -1.5
+
+
+def test_forward_diffusion_matches_diffusers():
+    """q(x_t | x_0) = √ᾱ_t x_0 + √(1 − ᾱ_t) ε, as diffusers' ``add_noise``."""
+    from equibot.diffusion import add_noise
+
+    ours = make_scheduler("ddpm")
+    ref = DDPMScheduler(num_train_timesteps=100, beta_schedule="squaredcos_cap_v2", clip_sample=False, prediction_type="epsilon")
+    g = torch.Generator().manual_seed(4)
+    x0, noise = torch.randn(5, 16, 7, generator=g), torch.randn(5, 16, 7, generator=g)
+    t = torch.tensor([0, 10, 50, 90, 99])
+    torch.testing.assert_close(add_noise(ours, x0, noise, t), ref.add_noise(x0, noise, t))
+
+
 def test_unknown_modes():
     with pytest.raises(ValueError, match="clip_sample"):
         clip_sample(torch.zeros(1, 7), LAYOUT, "sometimes")

@@ -156,6 +156,25 @@ def test_ema_schedule_follows_the_reference():
     assert decays[2] == pytest.approx(1 - 2**-0.75) and decays[3] == pytest.approx(1 - 3**-0.75)
 
 
+def test_ema_update_is_a_moving_average_with_that_decay():
+    """ema <- decay·ema + (1 − decay)·param, with the schedule above (decay 0 for the first two)."""
+    model = torch.nn.Linear(3, 1, bias=False).double()
+    ema = EMA(model, power=0.75)
+    expected = model.weight.detach().clone()
+    g = torch.Generator().manual_seed(0)
+    for _ in range(6):
+        with torch.no_grad():
+            model.weight.copy_(torch.randn(1, 3, generator=g, dtype=torch.float64))
+        ema.update(model)
+        d = ema.decay()
+        expected = d * expected + (1 - d) * model.weight.detach()
+        torch.testing.assert_close(ema.params[0], expected, rtol=1e-12, atol=1e-12)
+    assert 0 < ema.decay() < 1
+    target = torch.nn.Linear(3, 1, bias=False).double()
+    ema.copy_to(target)
+    assert torch.equal(target.weight, ema.params[0])
+
+
 def test_horizon_mismatch_is_explained(store, tmp_path):
     ds = WindowDataset(store, CFG.obs_horizon, CFG.pred_horizon + 8, num_points=32)
     with pytest.raises(ValueError, match="horizons"):
