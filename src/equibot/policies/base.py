@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import json
 import os
-from collections import deque
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -25,6 +24,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..deploy.controller import ChunkController, Frame
 from ..diffusion import add_noise, make_scheduler, sample_chunk
 from ..io import CheckpointError, atomic_save_safetensors, atomic_write_bytes, describe_weight_mismatch, load_safetensors
 from .config import PolicyConfig
@@ -48,8 +48,8 @@ class DiffusionPolicyBase(nn.Module):
         config.validate()
         self.config = config
         self.noise_scheduler = make_scheduler(config.noise_scheduler, config.num_train_timesteps, config.beta_schedule)
-        self._obs_queue: deque = deque(maxlen=config.obs_horizon)
-        self._action_queue: deque = deque()
+        self._controller = ChunkController(config.obs_horizon, config.pred_horizon, config.action_horizon, control_period=1.0)
+        self._control_step = 0  # select_action calls since reset(), the controller's clock
 
     # ------------------------------------------------------------------ method-specific parts
     def _encode(self, pc: torch.Tensor, state: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -209,22 +209,24 @@ class DiffusionPolicyBase(nn.Module):
 
     def reset(self) -> None:
         """Forget the observation history and the queued actions (call at the start of an episode)."""
-        self._obs_queue.clear()
-        self._action_queue.clear()
+        self._controller.reset()
+        self._control_step = 0
 
     @torch.no_grad()
     def select_action(self, obs: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
         """Receding-horizon control: ``obs = {"pc": [B, N, 3], "state": [B, S]}`` (the latest frame)
         -> the next action [B, A]. A new chunk is predicted when the queue of Ha actions runs out;
-        the history is padded with copies of the first frame at the start of an episode."""
-        self._obs_queue.append({k: obs[k] for k in ("pc", "state")})
-        while len(self._obs_queue) < self.config.obs_horizon:
-            self._obs_queue.appendleft(self._obs_queue[0])
-        if not self._action_queue:
-            window = {k: torch.stack([o[k] for o in self._obs_queue], dim=1) for k in ("pc", "state")}
-            chunk = self.predict_action_chunk(window, generator=generator)
-            self._action_queue.extend(chunk[:, : self.config.action_horizon].unbind(1))
-        return self._action_queue.popleft()
+        the history is padded with copies of the first frame at the start of an episode. One call
+        is one control period and prediction takes no time (the synchronous case of
+        :class:`equibot.deploy.ChunkController`, which this delegates to)."""
+        ctl = self._controller
+        ctl.observe(Frame(time=float(self._control_step), pc=obs["pc"], state=obs["state"]))
+        if ctl.needs_chunk():
+            window = ctl.window(axis=1)
+            chunk = self.predict_action_chunk({"pc": window["pc"], "state": window["state"]}, generator=generator)
+            ctl.accept_chunk(chunk.transpose(0, 1), observed_at=ctl.observed_at, ready_at=ctl.observed_at)
+        self._control_step += 1
+        return ctl.next_action()
 
     # ------------------------------------------------------------------ speed
     def compile_networks(self, **compile_kwargs: Any) -> "DiffusionPolicyBase":
