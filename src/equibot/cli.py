@@ -6,6 +6,7 @@
     equibot eval  --run runs/pusht/equibot_s0 --setups original R S P RSP --episodes 50
     equibot report --runs runs/pusht/* --out experiments/pusht
     equibot import-reference CKPT OUT_DIR   # convert a checkpoint of the authors' code
+    equibot serve --policy runs/pusht/equibot_s0   # serve predict_action_chunk to robots (localhost)
 
 Every command has ``--help``. Heavy imports happen inside the commands so that ``--help`` is instant.
 """
@@ -242,6 +243,47 @@ def cmd_import_reference(a: argparse.Namespace) -> None:
     sys.exit(main_args(a.ckpt, a.out_dir, a.policy_type, **overrides))
 
 
+def resolve_policy_dir(path: str) -> Path:
+    """A checkpoint directory (config.json + model.safetensors), or a run directory (its latest checkpoint)."""
+    p = Path(path)
+    if (p / "config.json").is_file():
+        return p
+    from .evaluation.protocol import list_checkpoints
+
+    if (p / "checkpoints").is_dir():
+        checkpoints = list_checkpoints(p)
+        if checkpoints:
+            return checkpoints[-1]
+        raise ValueError(f"run directory {p} has no checkpoint yet; train it longer or pass a checkpoint directory")
+    raise ValueError(f"{p} is neither a checkpoint directory (config.json + model.safetensors) nor a run directory with checkpoints/")
+
+
+def cmd_serve(a: argparse.Namespace) -> None:
+    import torch
+
+    from .deploy.server import PolicyServer, PolicyService
+    from .policies import load_policy
+
+    if a.threads is not None:
+        torch.set_num_threads(a.threads)
+    token = a.token or os.environ.get("EQUIBOT_SERVE_TOKEN") or None
+    directory = resolve_policy_dir(a.policy)
+    overrides = {"num_inference_steps": a.steps} if a.steps else {}
+    policy = load_policy(directory, **overrides).eval()
+    service = PolicyService(policy, token=token, max_sessions=a.max_sessions)
+    with PolicyServer(service, host=a.host, port=a.port, max_request_bytes=a.max_request_mb * 2**20) as server:
+        cfg = policy.config
+        print(f"serving {policy.policy_type} from {directory} on {server.address} "
+              f"(Ho={cfg.obs_horizon}, Hp={cfg.pred_horizon}, Ha={cfg.action_horizon}, {cfg.num_points} points, "
+              f"{cfg.noise_scheduler}-{cfg.num_inference_steps}; token {'required' if token else 'not required'}); Ctrl-C stops",
+              flush=True)
+        try:
+            server.serve(duration_s=a.duration)
+        except KeyboardInterrupt:
+            pass
+        print(f"stopped after {server.requests} requests", flush=True)
+
+
 # ------------------------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
     from .tasks import METHODS, task_names
@@ -315,6 +357,21 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--policy-type", choices=["equibot", "dp"], default=None, help="default: detected from the keys")
     i.add_argument("--ddim", type=int, default=None, metavar="K", help="sample with DDIM-K instead of the reference's DDPM-100")
     i.set_defaults(func=cmd_import_reference)
+
+    sv = sub.add_parser("serve", help="serve a policy's predict_action_chunk over ZeroMQ (localhost unless told otherwise)",
+                        description="Serve a trained policy to robot computers (equibot.deploy.client.PolicyClient). "
+                                    "Each client session keeps its own observation history. Binds to 127.0.0.1 by default; "
+                                    "any other --host needs a token (--token or EQUIBOT_SERVE_TOKEN).")
+    sv.add_argument("--policy", required=True, help="checkpoint directory, or a run directory (its latest checkpoint)")
+    sv.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1; 0.0.0.0 needs a token)")
+    sv.add_argument("--port", type=int, default=5555, help="TCP port (default 5555; 0 picks a free one)")
+    sv.add_argument("--token", default=None, help="shared secret clients must send (default: $EQUIBOT_SERVE_TOKEN)")
+    sv.add_argument("--steps", type=int, default=None, metavar="K", help="denoising steps (default: the checkpoint's)")
+    sv.add_argument("--threads", type=int, default=None, help="torch threads for inference (default: torch's)")
+    sv.add_argument("--max-sessions", type=int, default=64, help="open sessions at most (idle ones expire after 10 min)")
+    sv.add_argument("--max-request-mb", type=int, default=16, help="largest request accepted, MiB (default 16)")
+    sv.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
+    sv.set_defaults(func=cmd_serve)
     return p
 
 

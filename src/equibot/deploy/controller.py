@@ -61,6 +61,12 @@ class ObservationHistory:
     def reset(self) -> None:
         self._frames.clear()
 
+    def copy(self) -> "ObservationHistory":
+        """An independent history holding the same frames."""
+        other = ObservationHistory(self.obs_horizon)
+        other._frames.extend(self._frames)
+        return other
+
     def __len__(self) -> int:
         return len(self._frames)
 
