@@ -7,7 +7,7 @@ import pytest
 pytest.importorskip("pybullet")
 from scipy.spatial import Delaunay  # noqa: E402
 
-from equibot.envs.mobile.cover import ObjectCoveringEnv, box_coverage, generate_episode  # noqa: E402
+from equibot.envs.mobile.cover import ObjectCoveringEnv, box_coverage  # noqa: E402
 from equibot.envs.ood import SceneTransform  # noqa: E402
 from equibot.experts.mobile import generate_episode as generate_mobile_episode  # noqa: E402
 
@@ -91,8 +91,12 @@ def test_object_covering_demonstrator_succeeds(seed, demonstrations):
     assert ep["pc"].shape == (ep["n_steps"], 256, 3) and ep["action"].shape == (ep["n_steps"], 14)
 
 
-def test_module_generate_episode_is_the_canonical_1024_point_demo():
+def test_registry_generate_episode_is_the_canonical_1024_point_demo():
     import inspect
 
-    assert inspect.signature(generate_episode).parameters.keys() == {"seed"}
+    from equibot.tasks import get_task
+
+    task = get_task("cover")
+    assert inspect.signature(task.generate_episode).parameters.keys() == {"seed"}
+    assert task.num_points == 1024
     assert ObjectCoveringEnv.task_name == "cover" and ObjectCoveringEnv.default_horizon >= 30

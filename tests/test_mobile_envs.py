@@ -178,3 +178,34 @@ def test_cloth_folding_demonstrator_succeeds(seed, demonstrations):
     ep = demonstrations[ClothFoldingEnv, seed]
     assert ep["success"], ep["score"]
     assert ep["state"].shape == (ep["n_steps"], 26)
+
+
+def test_environments_do_not_import_the_demonstrators():
+    """``equibot.envs.mobile`` stands alone: the task registry composes environment and expert."""
+    import subprocess
+    import sys
+
+    code = ("import sys, equibot.envs.mobile.close, equibot.envs.mobile.cover, equibot.envs.mobile.fold; "
+            "print(sorted(m for m in sys.modules if m.startswith('equibot.experts')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
+
+
+def test_experts_read_no_private_attribute_of_an_environment():
+    """The scripted demonstrators use an environment's public API only (``env._x`` or ``self.env._x``)."""
+    import ast
+    from pathlib import Path
+
+    import equibot.experts
+
+    offences = []
+    for path in sorted(Path(equibot.experts.__file__).parent.glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if not (isinstance(node, ast.Attribute) and node.attr.startswith("_") and not node.attr.startswith("__")):
+                continue
+            base = node.value
+            is_env = (isinstance(base, ast.Name) and base.id == "env") or (
+                isinstance(base, ast.Attribute) and base.attr in ("env", "unwrapped"))
+            if is_env:
+                offences.append(f"{path.name}:{node.lineno}: .{node.attr}")
+    assert offences == []

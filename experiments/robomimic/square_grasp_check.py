@@ -55,8 +55,8 @@ def _scene(env) -> dict:
     nut = sim.model.body_name2id("SquareNut_main")
     handle = np.array(sim.data.site_xpos[sim.model.site_name2id("SquareNut_handle_site")], dtype=np.float64)
     r_nut = np.array(sim.data.body_xmat[nut], dtype=np.float64).reshape(3, 3)
-    grip = np.array(sim.data.site_xpos[env._eef_site], dtype=np.float64)
-    grip_yaw = _yaw(np.array(sim.data.site_xmat[env._eef_site], dtype=np.float64).reshape(3, 3))
+    grip = np.array(sim.data.site_xpos[env.eef_site_id], dtype=np.float64)
+    grip_yaw = _yaw(np.array(sim.data.site_xmat[env.eef_site_id], dtype=np.float64).reshape(3, 3))
     return {
         "grip_in_nut_frame_mm": (r_nut.T @ (grip - handle) * 1000.0).round(1).tolist(),
         "yaw_err_deg": round(float(np.degrees(_wrap(grip_yaw - (_yaw(r_nut) + np.pi / 2), np.pi))), 1),

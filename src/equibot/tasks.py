@@ -207,7 +207,11 @@ def _square() -> TaskSpec:
 
 
 def _mobile_task(name: str, module: str, env_class: str) -> TaskSpec:
-    """A mobile bimanual PyBullet task (``equibot.envs.mobile``): two arms, 1024-point object cloud."""
+    """A mobile bimanual PyBullet task (``equibot.envs.mobile``): two arms, 1024-point object cloud.
+
+    The environment and the waypoint-following demonstrator (``equibot.experts.mobile``) are
+    independent modules; this registry entry is where they meet.
+    """
     import importlib
 
     mod = importlib.import_module(f"equibot.envs.mobile.{module}")
@@ -216,11 +220,16 @@ def _mobile_task(name: str, module: str, env_class: str) -> TaskSpec:
     def make_env(scene=None, render_mode=None):
         return env_cls(scene=scene, num_points=1024, render_mode=render_mode)
 
+    def generate_episode(seed: int) -> dict:
+        from .experts.mobile import generate_episode as expert_episode
+
+        return expert_episode(env_cls, seed, num_points=1024)
+
     common = dict(noise_scheduler="ddim", num_inference_steps=8)
     return TaskSpec(
         name=name,
         make_env=make_env,
-        generate_episode=mod.generate_episode,
+        generate_episode=generate_episode,
         state_layout=mod.STATE_LAYOUT,
         action_layout=mod.ACTION_LAYOUT,
         num_points=1024,  # the paper's setting for the mobile tasks

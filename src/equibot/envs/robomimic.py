@@ -439,6 +439,11 @@ class RobomimicEnv(gym.Env):
         """The wrapped robosuite environment."""
         return self._suite_env
 
+    @property
+    def eef_site_id(self) -> int:
+        """MuJoCo site id of the arm's end-effector (``suite_env.sim.data.site_xpos[eef_site_id]``)."""
+        return self._eef_site
+
     def close(self):
         if self._renderer is not None:
             self._renderer.close()

@@ -3,16 +3,11 @@
 Square: see :class:`SquareExpert` (same PI law, without integral wind-up; privileged nut and peg
 poses; fingers across the nut's handle, the nut's *centre* carried over the peg and its yaw
 aligned to 0 mod 90° before it is lowered, its xy corrected continuously while lowering).
-Measured with ``generate_episode(task="square", seed=s, num_points=512, max_steps=400)`` on 2 CPU
-cores shared with another long job (``OMP_NUM_THREADS=1``): 20/20 successes on seeds 100-119,
-99-143 steps (mean 117) per demonstration, 12.6 s mean (8.1-16.9 s) at the ~100 ms per step that
-the loaded machine gave then (the load average was ~4); at the ~42 ms per step measured with the
-machine less loaded (load ~1) that is ~5 s of stepping plus ~1 s to build the env. Also 40/40 on
-seeds 0-39 (a 48 x 64 render, which changes nothing in the physics; mean 120 steps). The episode
-ends on success with the nut still held (the grip site, at the handle, is far enough from the
-nut's centre for ``_check_success``). The previous version reached 4-6/10 on seeds 100-109
-in ~320 steps: it grasped the handle lengthwise (one finger inside the nut's hole, which then
-sat on the peg top), and a handle pointing +x put the grasp out of the arm's reach over the peg.
+With ``generate_episode(task="square", seed=s, num_points=512, max_steps=400)`` it succeeded on
+20/20 of seeds 100-119 (99-143 steps, mean 117) and 40/40 of seeds 0-39 (with a 48 x 64 render,
+which changes nothing in the physics; mean 120 steps). The episode ends on success with the nut
+still held (the grip site, at the handle, is far enough from the nut's centre for
+``_check_success``). Time per demonstration: ``benchmarks/results-robomimic-envs.md``.
 
 Can: the expert uses privileged simulator state: the can's position (``Can_main`` body) and its target
 placement in the goal bin (robosuite's ``PickPlaceCan.target_bin_placements[object_id]``, the
@@ -99,7 +94,7 @@ class CanExpert:
 
     def eef_rot(self) -> np.ndarray:
         env = self.env
-        return np.array(self._sim.data.site_xmat[env._eef_site], dtype=np.float64).reshape(3, 3)
+        return np.array(self._sim.data.site_xmat[env.eef_site_id], dtype=np.float64).reshape(3, 3)
 
     # ------------------------------------------------------------------ episode parameters
     def reset(self) -> None:
@@ -319,7 +314,7 @@ class SquareExpert:
         robot = se.robots[0].robot_model
         self._q7 = sim.model.get_joint_qpos_addr(robot.joints[6])
         self._base = np.array(sim.data.body_xpos[sim.model.body_name2id(robot.root_body)], dtype=np.float64)
-        self.rot0 = np.array(sim.data.site_xmat[env._eef_site], dtype=np.float64).reshape(3, 3)
+        self.rot0 = np.array(sim.data.site_xmat[env.eef_site_id], dtype=np.float64).reshape(3, 3)
         self.psi0 = _yaw(self.rot0)
 
     def _plan_yaws(self, p, psi, q7, nut_yaw, handle, peg) -> tuple[float, float]:
@@ -355,7 +350,7 @@ class SquareExpert:
         p = state[:3]
         opening = float(state[12])
         self.hist.append(np.r_[p, opening])
-        rot = np.array(sim.data.site_xmat[env._eef_site], dtype=np.float64).reshape(3, 3)
+        rot = np.array(sim.data.site_xmat[env.eef_site_id], dtype=np.float64).reshape(3, 3)
         psi = _yaw(rot)
         q7 = float(sim.data.qpos[self._q7])
         nut = np.array(sim.data.body_xpos[self._nut], dtype=np.float64)

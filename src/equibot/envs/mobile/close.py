@@ -39,7 +39,6 @@ from equibot.envs.mobile.base import (
 
 __all__ = [
     "BoxClosingEnv",
-    "generate_episode",
     "BOX_SIZE",
     "FLAP_FRICTION",
     "STATE_LAYOUT",
@@ -166,11 +165,3 @@ class BoxClosingEnv(MobileBimanualEnv):
         for pt, v in back:
             sketch.append(Waypoint(np.stack([pt, hold1]), closed, v))
         return sketch
-
-
-def generate_episode(seed: int) -> dict:
-    """One scripted Box Closing demonstration in the canonical scene (default 1024 points); see
-    :func:`equibot.experts.mobile.generate_episode` for the returned dict."""
-    from equibot.experts.mobile import generate_episode as _generate
-
-    return _generate(BoxClosingEnv, seed)

@@ -60,7 +60,6 @@ from equibot.envs.mobile.fold import CLOTH_GRID, CLOTH_PARAMS, CLOTH_SIZE
 
 __all__ = [
     "ObjectCoveringEnv",
-    "generate_episode",
     "box_coverage",
     "BOX_SIZE",
     "CLOTH_SIZE",
@@ -233,9 +232,9 @@ class ObjectCoveringEnv(MobileBimanualEnv):
 
         29 control steps at 0.08-0.1 m/s; the dragged cloth slides up the box's near face and over
         its top, and the released cloth lies draped with its far edge ~8 cm and its near edge ~15 cm
-        beyond the box's faces. Measured (2-core machine shared with other jobs, one thread): final
-        reward 1.0 on seeds 0-3 of the canonical scene, seeds 0 and 4 in RSP, 1 and 5 in S, 6 in R
-        and 7 in P, 29-54 s per 50-step demonstration.
+        beyond the box's faces: final reward 1.0 on seeds 0-3 of the canonical scene, seeds 0 and 4
+        in RSP, 1 and 5 in S, 6 in R and 7 in P (``tests/test_mobile_cover.py`` checks canonical seeds 0
+        and 1).
         """
         c = self._cloth_canonical()
         b = self._box_canonical()
@@ -257,11 +256,3 @@ class ObjectCoveringEnv(MobileBimanualEnv):
             Waypoint(lay, free, 0.1),  # release
             Waypoint(lay + np.array([0.0, 0.0, 0.06]), free, 0.1),
         ]
-
-
-def generate_episode(seed: int) -> dict:
-    """One scripted Object Covering demonstration in the canonical scene (default 1024 points); see
-    :func:`equibot.experts.mobile.generate_episode` for the returned dict."""
-    from equibot.experts.mobile import generate_episode as _generate
-
-    return _generate(ObjectCoveringEnv, seed)

@@ -38,7 +38,6 @@ from equibot.envs.mobile.base import (
 
 __all__ = [
     "ClothFoldingEnv",
-    "generate_episode",
     "CLOTH_SIZE",
     "CLOTH_GRID",
     "CLOTH_PARAMS",
@@ -182,11 +181,3 @@ class ClothFoldingEnv(MobileBimanualEnv):
             Waypoint(lay, free, 0.1),  # release
             Waypoint(lay + np.array([0.0, 0.0, 0.06]), free, 0.1),
         ]
-
-
-def generate_episode(seed: int) -> dict:
-    """One scripted Cloth Folding demonstration in the canonical scene (default 1024 points); see
-    :func:`equibot.experts.mobile.generate_episode` for the returned dict."""
-    from equibot.experts.mobile import generate_episode as _generate
-
-    return _generate(ClothFoldingEnv, seed)
