@@ -29,6 +29,8 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+from equibot.envs.ood import OOD_SETUPS, PAPER_SETUPS
+
 from _runner import (
     EQUIBOT, add_threads_option, add_training_options, forward_stop_signals, load_run_info, save_run_info, sh, train_overrides,
     training_seconds,
@@ -41,7 +43,7 @@ def main() -> None:
     ap.add_argument("--out", required=True, help="where the results are written (committed)")
     ap.add_argument("--work", required=True, help="where demos and runs go (not committed)")
     ap.add_argument("--methods", nargs="+", default=["equibot", "dp", "dp_aug"])
-    ap.add_argument("--setups", nargs="+", default=["original", "R", "S", "P", "RSP"])
+    ap.add_argument("--setups", nargs="+", default=list(PAPER_SETUPS), choices=list(OOD_SETUPS))
     ap.add_argument("--demos", type=int, default=200)
     ap.add_argument("--steps", type=int, default=3000)
     add_training_options(ap)

@@ -136,3 +136,32 @@ def test_randomization_validation() -> None:
         SceneTransform(scale=np.array([1.0, -1.0, 1.0]))
     with pytest.raises(TypeError):
         OOD_SETUPS["R"].sample(np.random.RandomState(0))  # type: ignore[arg-type]
+
+
+def test_every_list_of_setups_comes_from_envs_ood():
+    """The command line, the reports and the task specs use this module's lists, not their own."""
+    from equibot.cli import SETUP_CHOICES, build_parser
+    from equibot.envs.ood import PAPER_SETUPS, SETUP_LABELS, SIMILARITY_SETUPS
+    from equibot.evaluation import report
+    from equibot.tasks import get_task, task_names
+
+    assert PAPER_SETUPS == ("original", "R", "S", "P", "RSP")
+    assert set(PAPER_SETUPS) <= set(OOD_SETUPS) and set(SETUP_LABELS) == set(OOD_SETUPS)
+    assert SETUP_CHOICES == list(OOD_SETUPS)
+    parser = build_parser()
+    assert parser.parse_args(["eval", "--run", "r"]).setups == list(PAPER_SETUPS)
+    assert parser.parse_args(["report", "--runs", "r", "--out", "o"]).setups == list(PAPER_SETUPS)
+    assert report.SETUP_ORDER == list(PAPER_SETUPS) and report.SETUP_NAMES == SETUP_LABELS
+    assert SIMILARITY_SETUPS == tuple(n for n, s in OOD_SETUPS.items() if s.is_similarity)
+    for name in task_names():
+        assert set(get_task(name).setups) <= set(OOD_SETUPS)
+    assert get_task("pusht").setups == tuple(OOD_SETUPS) and get_task("can").setups == SIMILARITY_SETUPS
+
+
+def test_setup_names_import_without_torch():
+    """The command line's choices come from here, and its --help must not wait for torch."""
+    import subprocess
+    import sys
+
+    code = "import sys, equibot.envs.ood; print('torch' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip() == "False"

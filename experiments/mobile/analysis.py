@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from equibot.envs.ood import OOD_SETUPS
 from equibot.evaluation.offline import ConstantActionPolicy
 from equibot.evaluation.protocol import list_checkpoints
 from equibot.evaluation.rollout import evaluate
@@ -28,7 +29,7 @@ from equibot.io import atomic_write_text
 from equibot.policies import load_policy
 from equibot.tasks import get_task
 
-SETUPS = ("original", "R", "S", "S_uniform", "P", "RSP", "RSP_uniform")
+SETUPS = tuple(OOD_SETUPS)
 
 
 def main() -> None:

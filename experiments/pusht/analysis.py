@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from equibot.envs.ood import OOD_SETUPS
 from equibot.envs.pusht import PushTEnv
 
 
@@ -45,7 +46,7 @@ def main() -> None:
         if not (run / "eval" / "original.json").exists():
             continue
         ref = {e["seed"]: e["score"] for e in json.loads((run / "eval" / "original.json").read_text())["episodes"]}
-        for setup in ("R", "S", "S_uniform", "P", "RSP", "RSP_uniform"):
+        for setup in [name for name in OOD_SETUPS if name != "original"]:
             path = run / "eval" / f"{setup}.json"
             if path.exists():
                 eps = json.loads(path.read_text())["episodes"]

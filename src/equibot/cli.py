@@ -19,7 +19,9 @@ import sys
 import time
 from pathlib import Path
 
-SETUP_CHOICES = ["original", "R", "S", "S_uniform", "P", "RSP", "RSP_uniform"]
+from .envs.ood import OOD_SETUPS, PAPER_SETUPS
+
+SETUP_CHOICES = list(OOD_SETUPS)
 
 # What an interrupted command has kept, printed on Ctrl-C instead of a traceback.
 INTERRUPT_HINTS = {
@@ -288,7 +290,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     e = sub.add_parser("eval", help="evaluate runs on OOD setups (fixed seeds, parallel episodes)")
     e.add_argument("--run", required=True, nargs="+", help="run directories")
-    e.add_argument("--setups", nargs="+", default=["original", "R", "S", "P", "RSP"], choices=SETUP_CHOICES)
+    e.add_argument("--setups", nargs="+", default=list(PAPER_SETUPS), choices=SETUP_CHOICES)
     e.add_argument("--episodes", type=int, default=50, help="episodes per setup and checkpoint (the paper: 10)")
     e.add_argument("--checkpoints", type=int, default=1, help="evaluate the last K checkpoints (the paper: 5)")
     e.add_argument("--step", type=int, default=None, metavar="N",
@@ -305,7 +307,7 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("report", help="aggregate evaluated runs into results.json, a markdown table and a bar chart")
     r.add_argument("--runs", required=True, nargs="+", help="run directories (grouped by the method in run.json)")
     r.add_argument("--out", required=True, help="output directory")
-    r.add_argument("--setups", nargs="+", default=["original", "R", "S", "P", "RSP"], choices=SETUP_CHOICES)
+    r.add_argument("--setups", nargs="+", default=list(PAPER_SETUPS), choices=SETUP_CHOICES)
     r.add_argument("--title", default="OOD evaluation")
     r.set_defaults(func=cmd_report)
 

@@ -16,6 +16,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from .envs.ood import OOD_SETUPS, SIMILARITY_SETUPS
 from .geometry import Layout
 
 
@@ -56,7 +57,7 @@ class TaskSpec:
     score_key: str = "score"
     policy_overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
     train_overrides: dict[str, Any] = field(default_factory=dict)
-    setups: tuple[str, ...] = ("original", "R", "S", "S_uniform", "P", "RSP", "RSP_uniform")
+    setups: tuple[str, ...] = tuple(OOD_SETUPS)
 
     def check_setups(self, setups) -> None:
         """Raise a ValueError naming the supported setups if any of ``setups`` is not one of them."""
@@ -192,7 +193,7 @@ def _robomimic_task(name: str) -> TaskSpec:
         policy_overrides={"equibot": dict(common), "dp": dict(common)},
         train_overrides=dict(batch_size=32, lr=1e-4, warmup_steps=200),
         # rigid motions and uniform scale of the whole scene only (see equibot.envs.robomimic)
-        setups=("original", "R", "P", "S_uniform", "RSP_uniform"),
+        setups=SIMILARITY_SETUPS,
     )
 
 

@@ -2,8 +2,9 @@
 
 A :class:`SceneRandomization` says *how* a scene may be transformed (rotation, per-axis or uniform
 scale with an aspect limit, Gaussian position offset); :meth:`SceneRandomization.sample` draws one
-:class:`SceneTransform` from a numpy Generator. The semantics follow the reference implementation
-(``reference-implementation.md`` §6.5):
+:class:`SceneTransform` from a numpy Generator. The setups are the paper's (Sec. 4.1, "Evaluation
+setups": rotation about the z axis, a scale of 1x to 2x with up to a 1.33 aspect-ratio change, a
+large position offset, and all three combined), with these distributions:
 
 - rotation: a yaw ``θ ~ U(0, 2π)`` about the vertical z axis through the scene centre;
 - scale: three values ``U(scale_low, scale_high)`` (one per axis x, y, z of the scene's canonical
@@ -34,14 +35,20 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
-from equibot.geometry import SIM3, rotation_about_z
+if TYPE_CHECKING:  # equibot.geometry imports torch; the setup names must not (the CLI's --help uses them)
+    from equibot.geometry import SIM3
 
 __all__ = [
     "SceneRandomization",
     "SceneTransform",
     "OOD_SETUPS",
+    "PAPER_SETUPS",
+    "SIMILARITY_SETUPS",
+    "SETUP_LABELS",
     "DEFAULT_POSITION_STD",
     "get_setup",
     "resolve_scene",
@@ -102,7 +109,8 @@ class SceneTransform:
     @property
     def rotation(self) -> np.ndarray:
         """The [3, 3] yaw rotation (float64)."""
-        return rotation_about_z(self.yaw)
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
     @property
     def is_similarity(self) -> bool:
@@ -131,12 +139,16 @@ class SceneTransform:
                 "similarity and has no SIM3 form; use apply_points() for positions, or sample from a "
                 "setup with uniform_scale=True (e.g. 'S_uniform')"
             )
+        from equibot.geometry import SIM3
+
         s = float(self.scale[0])
         R = self.rotation
         return SIM3(R, self.center + self.offset - s * (R @ self.center), s)
 
     def rigid_part(self) -> SIM3:
         """Yaw about ``center`` followed by the offset (no scale): ``x -> c + o + R (x - c)``."""
+        from equibot.geometry import SIM3
+
         R = self.rotation
         return SIM3(R, self.center + self.offset - R @ self.center, 1.0)
 
@@ -273,6 +285,24 @@ OOD_SETUPS: dict[str, SceneRandomization] = {
     "RSP_uniform": SceneRandomization(
         rotation=True, scale_low=1.0, scale_high=2.0, uniform_scale=True, position_std=DEFAULT_POSITION_STD
     ),
+}
+
+#: The paper's five setups, in its order: the default of evaluation, reports and experiment scripts.
+PAPER_SETUPS: tuple[str, ...] = ("original", "R", "S", "P", "RSP")
+
+#: The setups whose every transform is a similarity (rigid motion and uniform scale): what a task
+#: that can only move or rescale its whole scene (Robomimic) supports.
+SIMILARITY_SETUPS: tuple[str, ...] = tuple(name for name, setup in OOD_SETUPS.items() if setup.is_similarity)
+
+#: How tables and figures name the setups.
+SETUP_LABELS: dict[str, str] = {
+    "original": "Original",
+    "R": "R",
+    "S": "S",
+    "P": "P",
+    "RSP": "R+S+P",
+    "S_uniform": "S (uniform)",
+    "RSP_uniform": "R+S+P (uniform)",
 }
 
 

@@ -1,6 +1,7 @@
 """The paper's evaluation protocol for training runs, and the pooling of runs into result cells.
 
-Protocol (``reference-implementation.md`` §7.3, with fixed seeds):
+Protocol (the paper's: the last 5 checkpoints of each of 3 training seeds, 10 episodes each; here
+with fixed episode seeds):
 
 * a training run ``run_dir`` keeps its EMA checkpoints as ``run_dir/checkpoints/step_<7 digits>/``
   (each loadable by :func:`equibot.policies.load_policy`); the last ``num_checkpoints`` in sorted

@@ -15,6 +15,7 @@ import json
 from pathlib import Path
 from typing import Any, Iterable
 
+from ..envs.ood import PAPER_SETUPS, SETUP_LABELS
 from ..io import atomic_target, atomic_write_text
 
 __all__ = [
@@ -32,19 +33,11 @@ __all__ = [
 ]
 
 METHOD_NAMES = {"equibot": "EquiBot", "dp": "DP", "dp_aug": "DP+Aug"}
-SETUP_NAMES = {
-    "original": "Original",
-    "R": "R",
-    "S": "S",
-    "P": "P",
-    "RSP": "R+S+P",
-    "S_uniform": "S (uniform)",
-    "RSP_uniform": "R+S+P (uniform)",
-}
+SETUP_NAMES = SETUP_LABELS
 #: Fixed method colours (EquiBot orange-red, DP blue, DP+Aug green), so figures are comparable.
 METHOD_COLORS = {"equibot": "#d6502b", "dp": "#3b75af", "dp_aug": "#519e3e"}
 _EXTRA_COLORS = ["#8d69b8", "#84584e", "#d57dbe", "#7f7f7f", "#bcbd22", "#17becf"]
-SETUP_ORDER = ["original", "R", "S", "P", "RSP"]
+SETUP_ORDER = list(PAPER_SETUPS)
 METHOD_ORDER = ["equibot", "dp", "dp_aug"]
 _CELL_KEYS = ("mean", "std", "success_rate", "n")
 
