@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -210,7 +209,9 @@ def main() -> None:
                          "(a partial report while training continues; each task keeps the steps it was trained with)")
     args = ap.parse_args()
     forward_stop_signals()
-    os.environ.setdefault("MUJOCO_GL", "egl")
+    from equibot.runtime import use_offscreen_rendering
+
+    use_offscreen_rendering()  # MUJOCO_GL=egl unless set: the Robomimic tasks render offscreen
 
     out, work = Path(args.out), Path(args.work)
     out.mkdir(parents=True, exist_ok=True)

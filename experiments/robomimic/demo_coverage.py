@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -77,7 +76,9 @@ def main() -> None:
     ap.add_argument("--runs", nargs="+", required=True, help="evaluated Can runs under --work, e.g. can/dp_n25_s0")
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args()
-    os.environ.setdefault("MUJOCO_GL", "egl")
+    from equibot.runtime import use_offscreen_rendering
+
+    use_offscreen_rendering()  # MUJOCO_GL=egl unless set: the Robomimic tasks render offscreen
     runs = [args.work / r for r in args.runs]
     for run in runs:
         if not (run / "eval" / "original.json").is_file():

@@ -153,6 +153,9 @@ def train_run(task_name: str, method_name: str, data: Path, run_dir: Path, seed:
 
 
 def cmd_train(a: argparse.Namespace) -> None:
+    from .runtime import retain_freed_memory
+
+    retain_freed_memory()  # reuse freed activations instead of page-faulting fresh memory every step
     out = train_run(a.task, a.method, Path(a.data), Path(a.run), a.seed, a.steps, a.num_demos, a.batch_size, a.resume, a.lr,
                     compile=a.compile, state_every=a.state_every)
     if out["stopped_by"]:
@@ -213,8 +216,10 @@ def cmd_report(a: argparse.Namespace) -> None:
 def cmd_quickstart(a: argparse.Namespace) -> None:
     from .evaluation.protocol import aggregate, evaluate_run
     from .evaluation.report import write_results
+    from .runtime import retain_freed_memory
     from .tasks import get_task
 
+    retain_freed_memory()  # as `equibot train`
     out = Path(a.out)
     t0 = time.perf_counter()
     print(f"[quickstart] Push T: {a.demos} scripted demos, EquiBot and DP ({a.steps} steps each, CPU preset), "
@@ -321,7 +326,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> None:
+    from .runtime import use_offscreen_rendering
+
     args = build_parser().parse_args(argv)
+    use_offscreen_rendering()  # MuJoCo (Robomimic tasks) through EGL unless MUJOCO_GL says otherwise
     try:
         args.func(args)
     except (ValueError, FileNotFoundError) as e:

@@ -1,13 +1,17 @@
-"""Process-wide settings for long CPU workloads (training, benchmarks).
+"""Process-wide settings, for entry points (the ``equibot`` command, experiment and benchmark
+scripts) and programs that ask for them; importing equibot or building an environment applies none.
 
 ``retain_freed_memory()`` asks glibc's ``malloc`` to keep freed memory for reuse. By default glibc
 serves large blocks (above a threshold that adapts up to 32 MiB) with ``mmap`` and hands freed
 memory at the top of the heap back to the kernel; a training step that allocates and frees
-hundreds of MB of activations then touches fresh pages every step. On this project's development
-VM that cost up to 200,000 page faults and about 1 s per EquiBot training step at batch 32
-(``benchmarks/README.md``). With the threshold pinned at its maximum and trimming effectively off,
-the same step takes a few faults; peak memory is unchanged, but the process does not shrink
-between steps.
+hundreds of MB of activations then touches fresh pages every step (measurements:
+``benchmarks/README.md``). With the threshold pinned at its maximum and trimming effectively off,
+the same step takes a few page faults; peak memory is unchanged, but the process does not shrink
+between steps. ``equibot train`` and ``equibot quickstart`` apply it.
+
+``use_offscreen_rendering()`` makes MuJoCo (the Robomimic tasks) render offscreen through EGL
+unless ``MUJOCO_GL`` already names a backend. The ``equibot`` command applies it before any
+command runs.
 """
 
 from __future__ import annotations
@@ -36,3 +40,12 @@ def retain_freed_memory() -> bool:
         return False
     mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
     return bool(mallopt(_M_MMAP_THRESHOLD, _MAX_MMAP_THRESHOLD)) and bool(mallopt(_M_TRIM_THRESHOLD, 2**31 - 1))
+
+
+def use_offscreen_rendering(backend: str = "egl") -> str:
+    """Set ``MUJOCO_GL`` to ``backend`` unless it is set already; return the backend in effect.
+
+    MuJoCo chooses its GL backend when it is first imported, so call this before anything imports
+    ``mujoco`` (robosuite included). Child processes started afterwards inherit the setting.
+    """
+    return os.environ.setdefault("MUJOCO_GL", backend)

@@ -1,10 +1,13 @@
 """Robomimic's Can and Square tasks (robosuite ``PickPlaceCan`` / ``NutAssemblySquare``), point-cloud observations.
 
-First version: one Panda arm, robosuite's default composite controller for the Panda (an OSC_POSE
-arm controller, ``input_type="delta"``, ``input_ref_frame="base"``, plus the simple grip
-controller), control at robosuite's default ``control_freq = 20`` Hz (``CONTROL_DT = 0.05`` s per
-action). robosuite must be installed (it is an optional dependency); importing this module does
-not import robosuite, constructing :class:`RobomimicEnv` does.
+One Panda arm, robosuite's default composite controller for the Panda (an OSC_POSE arm controller,
+``input_type="delta"``, ``input_ref_frame="base"``, plus the simple grip controller), control at
+robosuite's default ``control_freq = 20`` Hz (``CONTROL_DT = 0.05`` s per action). robosuite must
+be installed (it is an optional dependency); importing this module does not import robosuite,
+constructing :class:`RobomimicEnv` does. The cloud is rendered offscreen: on a machine without a
+display, set ``MUJOCO_GL`` (e.g. ``egl``) or call :func:`equibot.runtime.use_offscreen_rendering`
+before the first environment is built (the ``equibot`` command does); the constructor leaves the
+process environment alone and raises a :class:`RuntimeError` saying so when neither was done.
 
 Observation ``{"pc": float32 [M, 3], "state": float32 [13]}``, everything in the world frame
 (metres):
@@ -83,6 +86,7 @@ the same observations.
 from __future__ import annotations
 
 import os
+import sys
 from typing import Any
 
 import gymnasium as gym
@@ -136,6 +140,11 @@ TASKS: dict[str, dict[str, Any]] = {
 }
 
 _MJOBJ_GEOM = 5  # mujoco.mjtObj.mjOBJ_GEOM
+
+
+def _headless() -> bool:
+    """True on Linux without a display, where MuJoCo's default backend (GLFW) cannot open a context."""
+    return sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
 def unproject_depth(depth: np.ndarray, fovy_deg: float, cam_pos: np.ndarray, cam_mat: np.ndarray,
@@ -213,7 +222,12 @@ class RobomimicEnv(gym.Env):
         self._g = self._transform.as_sim3()
         self._g_inv = self._g.inverse()
 
-        os.environ.setdefault("MUJOCO_GL", "egl")
+        if "MUJOCO_GL" not in os.environ and "mujoco" not in sys.modules and _headless():
+            raise RuntimeError(
+                "RobomimicEnv renders offscreen, and MuJoCo picks its GL backend from MUJOCO_GL when it is first "
+                "imported: set MUJOCO_GL=egl (or osmesa) in the environment, or call "
+                "equibot.runtime.use_offscreen_rendering() before building the environment (the equibot command does)"
+            )
         import mujoco  # noqa: F401  (after MUJOCO_GL is set)
         import robosuite as suite
 
