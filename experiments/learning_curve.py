@@ -7,11 +7,11 @@ rewritten atomically after every (run, checkpoint, setup), and cells already in 
 interrupted or extended run (more checkpoints since) continues where it stopped. ``--figure``
 draws mean score ± standard error against the training step, one line per run and setup.
 
-Example (the Push T pilot in experiments/pusht/README.md)::
+Example (the Push T learning curve in experiments/pusht/diagnostics/README.md)::
 
-    python experiments/learning_curve.py --runs runs/pilot2/dp40k_lr1e-3 runs/pilot2/eq30k_lr1e-3 \\
-        --setups original R S RSP --episodes 20 --out experiments/pusht/pilot_curve.json \\
-        --figure experiments/pusht/pilot_curve.png --table experiments/pusht/pilot_curve.md
+    python experiments/learning_curve.py --runs runs/exp_pusht_v2/dp_s0 runs/exp_pusht_v2/equibot_s0 \\
+        --setups original R S RSP --episodes 20 --out experiments/pusht/diagnostics/curve_v2.json \\
+        --table experiments/pusht/diagnostics/curve_v2.md --figure experiments/pusht/diagnostics/curve_v2.png
 """
 
 from __future__ import annotations

@@ -152,7 +152,7 @@ def _pusht() -> TaskSpec:
         score_key="max_score",
         policy_overrides={"equibot": dict(common, knn=8), "dp": dict(common)},
         # lr 1e-3: at 1e-4 nothing was learned in 12,000 steps; at 1e-3 DP reaches 0.59 in 16,000
-        # (experiments/pusht/README.md, pilot learning curves).
+        # (experiments/pusht/diagnostics/README.md, "How the setting was found").
         train_overrides=dict(batch_size=64, lr=1e-3, warmup_steps=200),
     )
 

@@ -1,4 +1,4 @@
-"""Checks behind experiments/pusht/README.md, computed from the evaluated runs.
+"""Checks behind experiments/pusht/README.md and diagnostics/README.md, computed from the evaluated runs.
 
 * ``do_nothing``: the score of a policy that never moves the block (the initial coverage of the goal),
   over the same fixed episode seeds as the evaluation (100000 ...).
@@ -16,7 +16,7 @@
   the correlation of that difference with the aspect ratio. A uniform scale is a similarity, so an
   equivariant policy loses nothing from it; a stretched T is a block it has never seen.
 
-    python experiments/pusht/analysis.py --work runs/exp_pusht_v2 --out experiments/pusht/analysis.json
+    python experiments/pusht/diagnostics/analysis.py --work runs/exp_pusht_v2 --out experiments/pusht/diagnostics/analysis.json
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ from equibot.envs.pusht import PushTEnv
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", default="runs/exp_pusht")
-    ap.add_argument("--out", default="experiments/pusht/analysis.json")
+    ap.add_argument("--out", default="experiments/pusht/diagnostics/analysis.json")
     ap.add_argument("--episodes", type=int, default=50)
     args = ap.parse_args()
     out: dict = {}

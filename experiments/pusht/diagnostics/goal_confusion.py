@@ -12,10 +12,10 @@ Checkpoints trained on the earlier Push T observation (the goal's 8 corners appe
 state fields") are fed that observation, rebuilt from the same simulation, so both can be compared
 with the current code::
 
-    python experiments/pusht/goal_confusion.py --demos runs/exp_pusht_v2/pusht_demos.zarr \\
+    python experiments/pusht/diagnostics/goal_confusion.py --demos runs/exp_pusht_v2/pusht_demos.zarr \\
         --checkpoints runs/pilot2/eq30k_lr1e-3/checkpoints/step_0012000 \\
                       runs/pilot2/dp40k_lr1e-3/checkpoints/step_0016000 \\
-        --out experiments/pusht/goal_confusion.json
+        --out experiments/pusht/diagnostics/goal_confusion.json
 """
 
 from __future__ import annotations
