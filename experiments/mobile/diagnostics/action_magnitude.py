@@ -8,9 +8,9 @@ Printed per field: [predicted, demonstrated] mean norm; the JSON also has, per f
 error (mean |predicted − demonstrated| over mean |demonstrated|) and the median cosine between
 them where the demonstrator moves: how well the policy fits these windows at all.
 
-    python experiments/mobile/action_magnitude.py --store runs/exp_mobile_v2/close/close_demos.zarr \
+    python experiments/mobile/diagnostics/action_magnitude.py --store runs/exp_mobile_v2/close/close_demos.zarr \
         --policy runs/exp_mobile_v2/close/{equibot,dp,dp_aug}_s0/checkpoints/step_0002500 \
-        --out experiments/mobile/close_v2/action_magnitude.json
+        --out experiments/mobile/close/diagnostics/action_magnitude.json
 """
 
 from __future__ import annotations

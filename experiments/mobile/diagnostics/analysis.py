@@ -1,4 +1,4 @@
-r"""Reference numbers behind experiments/mobile/README.md, from the evaluated runs.
+r"""Reference numbers behind experiments/mobile/README.md and its diagnostics, from the evaluated runs.
 
 * ``do_nothing``: per task and setup, the final reward of a policy whose arms stand still
   (zero velocities, grippers open) through the evaluation's own rollout code, on the same fixed
@@ -9,7 +9,7 @@ r"""Reference numbers behind experiments/mobile/README.md, from the evaluated ru
 * ``paired_change_vs_original``: per run and setup, the mean of score(setup) − score(original)
   over the same seeds, its standard error and the per-episode values.
 
-    python experiments/mobile/analysis.py --work runs/exp_mobile --out experiments/mobile/analysis.json \
+    python experiments/mobile/diagnostics/analysis.py --work runs/exp_mobile --out experiments/mobile/diagnostics/analysis_300_steps.json \
         [--dir close=runs/exp_mobile/close_lr1e-3] [--tasks close --episodes 10 --setups original RSP]
 """
 
@@ -37,7 +37,7 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=Path("runs/exp_mobile"), help="holds run_ood.py's --work of each task, <work>/<task>")
     ap.add_argument("--dir", action="append", default=[], metavar="TASK=PATH",
                     help="a task whose run_ood.py --work is elsewhere, e.g. close=runs/exp_mobile/close_lr1e-3")
-    ap.add_argument("--out", type=Path, default=Path("experiments/mobile/analysis.json"))
+    ap.add_argument("--out", type=Path, default=Path("experiments/mobile/diagnostics/analysis_300_steps.json"))
     ap.add_argument("--tasks", nargs="+", default=["fold", "cover", "close"])
     ap.add_argument("--episodes", type=int, default=2, help="the evaluation's episodes per setup")
     ap.add_argument("--setups", nargs="+", default=list(SETUPS), choices=SETUPS, help="the evaluation's setups")
