@@ -1,4 +1,4 @@
-"""experiments/robomimic/square_fit_check.py: the demonstration windows it builds and its agreement scores."""
+"""experiments/robomimic/diagnostics/square_fit_check.py: the demonstration windows it builds and its agreement scores."""
 
 import sys
 from pathlib import Path
@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments" / "robomimic"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments" / "robomimic" / "diagnostics"))
 from square_fit_check import fit_stats, windows  # noqa: E402
 
 from equibot.data.store import EpisodeStore  # noqa: E402
@@ -70,7 +70,7 @@ def test_a_store_with_another_action_layout_is_refused(tmp_path):
 
     store = EpisodeStore.create(tmp_path / "p.zarr", EEF_STATE, Layout([("vel", "vector")]), N)
     store.append_episode(pc=np.zeros((3, N, 3)), state=np.zeros((3, EEF_STATE.size)), action=np.zeros((3, 3)))
-    script = Path(__file__).resolve().parents[1] / "experiments" / "robomimic" / "square_fit_check.py"
+    script = Path(__file__).resolve().parents[1] / "experiments" / "robomimic" / "diagnostics" / "square_fit_check.py"
     r = subprocess.run([sys.executable, str(script), "--store", str(tmp_path / "p.zarr"), "--policy", "x",
                         "--out", str(tmp_path / "o.json")], capture_output=True, text=True)
     assert r.returncode != 0 and "robomimic layouts" in r.stderr and "Traceback" not in r.stderr

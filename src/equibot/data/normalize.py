@@ -112,7 +112,7 @@ def fit_equibot(
             beyond the unit ball: 27 % of the frames of the scripted Can demonstrations (up to norm
             1.8) and 17 % of Square's (up to 3.4). Sampling with ``per_vector_norm`` clipping at 1
             pulls those back; on an undertrained Can policy this still predicted the demonstrations
-            better than clipping at 2 or not clipping (experiments/robomimic/README.md).
+            better than clipping at 2 or not clipping (experiments/robomimic/diagnostics/README.md).
 
     Returns a dict with ``target_norm`` (float) and ``state`` / ``action`` :class:`Normalizer`.
     """

@@ -266,7 +266,7 @@ class SquareExpert:
     realises a fraction of it, so the grasp turn spans most of the approach: over the first 25
     demonstrations, |ω_z| > 0.3 rad/s in a median of 32 of the 44 steps before the grasp). A gentler
     law (gain 2.5–3.5 /s, at most 1.5–2.5 rad/s) made the demonstrations ~50 % longer and did not
-    improve the policies' grasps at equal training steps (``experiments/robomimic/README.md``). Gains,
+    improve the policies' grasps at equal training steps (``experiments/robomimic/diagnostics/README.md``). Gains,
     speeds, the grasp point, heights, tolerances and waiting times are drawn per episode from the
     expert's RNG (all within the ranges measured to succeed).
 

@@ -9,9 +9,9 @@ the success rate below / above the median distance. The data-efficiency claim sa
 non-equivariant policy needs demonstrations near every test scene; this measures whether that is
 where Diffusion Policy fails here.
 
-    python experiments/robomimic/demo_coverage.py --work runs/exp_robomimic_v2 \
+    python experiments/robomimic/diagnostics/demo_coverage.py --work runs/exp_robomimic_v2 \
         --runs can/dp_n25_s0 can/dp_n50_s0 can/equibot_n25_s0 can/equibot_n50_s0 \
-        --out experiments/robomimic/demo_coverage.json
+        --out experiments/robomimic/diagnostics/demo_coverage.json
 """
 
 from __future__ import annotations

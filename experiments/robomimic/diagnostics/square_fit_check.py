@@ -19,11 +19,11 @@ samples ``--samples`` chunks (seeded generators); reported per policy and group:
 A policy that fits its training set agrees in (nearly) every training window; chance is 0.5. Any
 store with the robomimic action layout (gripper, v, ω) works, Can's too.
 
-    python experiments/robomimic/square_fit_check.py --store runs/exp_robomimic_v2/square_demos.zarr \\
+    python experiments/robomimic/diagnostics/square_fit_check.py --store runs/exp_robomimic_v2/square_demos.zarr \\
         --policy runs/exp_robomimic_v2/square/dp_n25_s0/checkpoints/step_0020000 --num-demos 25 \\
         --out /tmp/square_fit_check.json
 
-(the committed results and their commands: ``experiments/robomimic/README.md``, section Square).
+(the committed results and their commands: ``experiments/robomimic/diagnostics/README.md``).
 """
 
 from __future__ import annotations

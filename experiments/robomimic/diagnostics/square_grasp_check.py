@@ -21,12 +21,12 @@ store, the angular-velocity norms of its actions (percentiles) and the first yaw
 the current :class:`~equibot.experts.robomimic.SquareExpert`, whatever demonstrator a policy was
 trained on.
 
-    MUJOCO_GL=egl python experiments/robomimic/square_grasp_check.py \\
+    MUJOCO_GL=egl python experiments/robomimic/diagnostics/square_grasp_check.py \\
         --policy expert runs/exp_robomimic_v2/square/equibot_n25_s0/checkpoints/step_0008000 \\
         --seeds 0 1 2 3 4 100000 100001 100002 100003 100004 100005 \\
         --stores runs/exp_robomimic_v2/square_demos.zarr --out /tmp/square_grasp_check.json
 
-(the committed results and their commands: ``experiments/robomimic/README.md``, section Square).
+(the committed results and their commands: ``experiments/robomimic/diagnostics/README.md``).
 """
 
 from __future__ import annotations

@@ -8,8 +8,8 @@ r"""Does EquiBot's sample clipping hold back the Robomimic policies? Two measure
    demonstrations (:func:`equibot.evaluation.offline.heldout_action_error`) when sampling with
    clipping at 1 (the default), at 2, or none.
 
-    python experiments/robomimic/clip_check.py --work runs/exp_robomimic --run can/equibot_n25_s0 \\
-        --out experiments/robomimic/steps400/clip_check.json
+    python experiments/robomimic/diagnostics/clip_check.py --work runs/exp_robomimic --run can/equibot_n25_s0 \\
+        --out experiments/robomimic/diagnostics/steps400/clip_check.json
 """
 
 from __future__ import annotations
@@ -53,7 +53,7 @@ def main() -> None:
     ap.add_argument("--tasks", nargs="+", default=["can", "square"])
     ap.add_argument("--num-demos", type=int, default=100, help="demonstrations the canonical norms are measured on")
     ap.add_argument("--windows", type=int, default=128)
-    ap.add_argument("--out", type=Path, default=Path("experiments/robomimic/steps400/clip_check.json"))
+    ap.add_argument("--out", type=Path, default=Path("experiments/robomimic/diagnostics/steps400/clip_check.json"))
     args = ap.parse_args()
     out = {"canonical_action_norms": {t: canonical_norms(args.work / f"{t}_demos.zarr", args.num_demos) for t in args.tasks}}
     run = args.work / args.run
