@@ -51,3 +51,35 @@ def test_readme_python_examples_run(tmp_path, monkeypatch):
     assert "steps=2000, batch_size=64" in training
     exec(compile(training.replace("steps=2000, batch_size=64", "steps=2, batch_size=4"), "README-training", "exec"), {})
     assert (tmp_path / "runs" / "my_run" / "metrics.jsonl").is_file()
+
+
+def _anchor(heading: str) -> str:
+    """GitHub's anchor for a markdown heading."""
+    import re
+
+    return re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
+
+
+def test_relative_links_in_the_docs_resolve():
+    """Every relative link (and #anchor) of README.md, docs/, experiments/ and benchmarks/ points at
+    something in the repository."""
+    import re
+
+    files = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")), *sorted((ROOT / "experiments").rglob("*.md")),
+             *sorted((ROOT / "benchmarks").glob("*.md"))]
+    assert (ROOT / "LICENSE").is_file() and len(files) > 5
+    broken = []
+    for md in files:
+        text = re.sub(r"```.*?```", "", md.read_text(), flags=re.S)
+        for target in re.findall(r"\[[^\]]*\]\(([^)\s]+)\)", text):
+            if re.match(r"[a-z]+:", target):
+                continue
+            path, _, anchor = target.partition("#")
+            dest = (md.parent / path) if path else md
+            if not dest.exists():
+                broken.append(f"{md.relative_to(ROOT)}: {target}")
+            elif anchor and dest.suffix == ".md":
+                headings = re.findall(r"^#+ (.+)$", re.sub(r"```.*?```", "", dest.read_text(), flags=re.S), flags=re.M)
+                if anchor not in {_anchor(h) for h in headings}:
+                    broken.append(f"{md.relative_to(ROOT)}: {target} (no such heading)")
+    assert broken == []
