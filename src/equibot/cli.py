@@ -257,7 +257,7 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
 
-    q = sub.add_parser("quickstart", help="Push T end to end in about 15 minutes on 2 CPU cores")
+    q = sub.add_parser("quickstart", help="Push T end to end on a CPU: demos, training, OOD evaluation, table and figure")
     q.add_argument("--out", default="runs/quickstart", help="output directory (default: runs/quickstart)")
     q.add_argument("--demos", type=int, default=60, help="scripted demonstrations to generate (default 60)")
     q.add_argument("--steps", type=int, default=1500, help="training steps per method (default 1500)")

@@ -3,9 +3,8 @@
 ``mujoco.Renderer`` draws the scene twice when a caller wants both images: once in depth mode and
 once in segmentation mode. Both modes draw with the same scene flags (``mjRND_SEGMENT`` and
 ``mjRND_IDCOLOR``), so a single ``mjr_render`` followed by one ``mjr_readPixels`` of the colour
-*and* the depth buffer gives exactly the two images. On these CPU machines (EGL / OSMesa software
-rendering) a pass of a 320 x 240 image costs about 20 ms, which is a third of a Robomimic
-demonstration step.
+*and* the depth buffer gives exactly the two images, in half the time (render times:
+``benchmarks/results-robomimic-envs.md``).
 
 The single pass uses the renderer's drawing state (``_rect``, ``_scene``, ``_mjr_context``,
 ``_gl_context``, ``_model``), which is not public API; when a mujoco release changes it, the

@@ -1,7 +1,7 @@
 """Offline evaluation: how well a policy predicts held-out demonstrations' actions.
 
-Rollouts answer the question that matters (does the policy succeed?) but cost ~30 s per robomimic
-episode on a CPU and say nothing until a policy is good enough to succeed. The held-out action
+Rollouts answer the question that matters (does the policy succeed?) but cost a simulated episode
+each and say nothing until a policy is good enough to succeed. The held-out action
 error is a cheap, graded companion: for windows of demonstrations the policy was *not* trained on,
 sample an action chunk from the policy's observations and compare its first ``action_horizon``
 actions (the part that would be executed) with the demonstrator's.

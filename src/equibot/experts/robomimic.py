@@ -31,8 +31,8 @@ norm clipped to a speed limit: 0.8–1.0 m/s for free motion (the OSC's saturati
 component; because of the lag the achieved speed is only ~0.2 m/s), 0.3–0.45 m/s within 5 cm of
 the grasp and release points. The grasp is ~1–2.5 cm above the can's body origin (lower, the
 fingertips touch the bin floor); the descent and the lowering also end when the arm stalls.
-Measured (2 shared CPU cores, 256 points): 10/10 successes on seeds 100–109, ~155 steps and ~10 s
-per demonstration (most of it is the point-cloud rendering). Angular velocity is
+With 256 points it succeeded on 10/10 of seeds 100–109 (~155 steps per demonstration; the tests
+run seeds 0–2). Angular velocity is
 a small proportional correction towards the initial (pointing-down) orientation, which otherwise
 drifts slowly in yaw; it is zero when the orientation is held. Gains, speeds, waypoint offsets and
 waiting times are drawn per episode from a numpy RNG seeded by the expert seed, so the
@@ -268,9 +268,7 @@ class SquareExpert:
     law (gain 2.5–3.5 /s, at most 1.5–2.5 rad/s) made the demonstrations ~50 % longer and did not
     improve the policies' grasps at equal training steps (``experiments/robomimic/diagnostics/README.md``). Gains,
     speeds, the grasp point, heights, tolerances and waiting times are drawn per episode from the
-    expert's RNG (all within the ranges measured to succeed).
-
-    Measured (2 CPU cores shared with another job, ``OMP_NUM_THREADS=1``): see the module docstring.
+    expert's RNG (all within the ranges measured to succeed). Success rates: the module docstring.
     """
 
     PHASES = ("approach", "close", "lift", "carry", "lower", "release", "retreat", "regrasp")

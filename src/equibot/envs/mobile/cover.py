@@ -91,7 +91,7 @@ def box_coverage(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
     """``V(box ∩ hull(points)) / V(box)`` for the axis-aligned box ``[lo, hi]`` and points [V, 3].
 
     Exact (half-space intersection of the hull's and the box's facets); 0 when the hull has no
-    volume or misses the box. Under 10 ms for the 225 cloth nodes (small next to a 0.6 s step).
+    volume or misses the box.
     """
     pts = np.asarray(points, dtype=np.float64)
     lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)

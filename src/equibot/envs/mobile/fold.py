@@ -49,7 +49,7 @@ __all__ = [
 
 #: Canonical cloth side (m), as the paper.
 CLOTH_SIZE = 0.275
-#: Vertices per cloth side (225 nodes: about 4 ms per physics step on one core).
+#: Vertices per cloth side (225 nodes; step times: ``benchmarks/results-mobile-envs.md``).
 CLOTH_GRID = 15
 #: The reference's soft-body parameters for the folding cloth (``p.loadSoftBody`` keywords).
 CLOTH_PARAMS = dict(
