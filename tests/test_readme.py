@@ -1,4 +1,5 @@
-"""The README's first commands are what CI runs, so a clean clone proves the README is enough."""
+"""The README: its first commands are what CI runs (so a clean clone proves the README is enough),
+its Python examples run, and its links (and those of docs/, experiments/ and benchmarks/) resolve."""
 
 from pathlib import Path
 

@@ -271,8 +271,8 @@ class SceneRandomization:
         return SceneTransform(yaw=yaw, scale=scale, offset=offset, center=np.asarray(center, dtype=np.float64))
 
 
-#: The paper's evaluation setups. "S" is non-uniform (the paper's S, the README's R+Sn without R);
-#: "RSP_uniform" is an extra similarity-only variant of R+S+P, useful for exact equivariance checks.
+#: Every OOD setup, by name: the paper's five (``PAPER_SETUPS``; "S" is its non-uniform scale) and
+#: the similarity-only variants "S_uniform" and "RSP_uniform", for exact equivariance checks.
 OOD_SETUPS: dict[str, SceneRandomization] = {
     "original": SceneRandomization(),
     "R": SceneRandomization(rotation=True),
