@@ -20,7 +20,9 @@ import sys
 import time
 from pathlib import Path
 
-SETUP_CHOICES = ["original", "R", "S", "S_uniform", "P", "RSP", "RSP_uniform"]
+from .envs.ood import OOD_SETUPS, PAPER_SETUPS
+
+SETUP_CHOICES = list(OOD_SETUPS)
 
 # What an interrupted command has kept, printed on Ctrl-C instead of a traceback.
 INTERRUPT_HINTS = {
@@ -152,6 +154,9 @@ def train_run(task_name: str, method_name: str, data: Path, run_dir: Path, seed:
 
 
 def cmd_train(a: argparse.Namespace) -> None:
+    from .runtime import retain_freed_memory
+
+    retain_freed_memory()  # reuse freed activations instead of page-faulting fresh memory every step
     out = train_run(a.task, a.method, Path(a.data), Path(a.run), a.seed, a.steps, a.num_demos, a.batch_size, a.resume, a.lr,
                     compile=a.compile, state_every=a.state_every)
     if out["stopped_by"]:
@@ -212,8 +217,10 @@ def cmd_report(a: argparse.Namespace) -> None:
 def cmd_quickstart(a: argparse.Namespace) -> None:
     from .evaluation.protocol import aggregate, evaluate_run
     from .evaluation.report import write_results
+    from .runtime import retain_freed_memory
     from .tasks import get_task
 
+    retain_freed_memory()  # as `equibot train`
     out = Path(a.out)
     t0 = time.perf_counter()
     print(f"[quickstart] Push T: {a.demos} scripted demos, EquiBot and DP ({a.steps} steps each, CPU preset), "
@@ -292,7 +299,7 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
 
-    q = sub.add_parser("quickstart", help="Push T end to end in about 15 minutes on 2 CPU cores")
+    q = sub.add_parser("quickstart", help="Push T end to end on a CPU: demos, training, OOD evaluation, table and figure")
     q.add_argument("--out", default="runs/quickstart", help="output directory (default: runs/quickstart)")
     q.add_argument("--demos", type=int, default=60, help="scripted demonstrations to generate (default 60)")
     q.add_argument("--steps", type=int, default=1500, help="training steps per method (default 1500)")
@@ -330,7 +337,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     e = sub.add_parser("eval", help="evaluate runs on OOD setups (fixed seeds, parallel episodes)")
     e.add_argument("--run", required=True, nargs="+", help="run directories")
-    e.add_argument("--setups", nargs="+", default=["original", "R", "S", "P", "RSP"], choices=SETUP_CHOICES)
+    e.add_argument("--setups", nargs="+", default=list(PAPER_SETUPS), choices=SETUP_CHOICES)
     e.add_argument("--episodes", type=int, default=50, help="episodes per setup and checkpoint (the paper: 10)")
     e.add_argument("--checkpoints", type=int, default=1, help="evaluate the last K checkpoints (the paper: 5)")
     e.add_argument("--step", type=int, default=None, metavar="N",
@@ -347,7 +354,7 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("report", help="aggregate evaluated runs into results.json, a markdown table and a bar chart")
     r.add_argument("--runs", required=True, nargs="+", help="run directories (grouped by the method in run.json)")
     r.add_argument("--out", required=True, help="output directory")
-    r.add_argument("--setups", nargs="+", default=["original", "R", "S", "P", "RSP"], choices=SETUP_CHOICES)
+    r.add_argument("--setups", nargs="+", default=list(PAPER_SETUPS), choices=SETUP_CHOICES)
     r.add_argument("--title", default="OOD evaluation")
     r.set_defaults(func=cmd_report)
 
@@ -376,7 +383,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> None:
+    from .runtime import use_offscreen_rendering
+
     args = build_parser().parse_args(argv)
+    use_offscreen_rendering()  # MuJoCo (Robomimic tasks) through EGL unless MUJOCO_GL says otherwise
     try:
         args.func(args)
     except (ValueError, FileNotFoundError) as e:

@@ -16,6 +16,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from .envs.ood import OOD_SETUPS, SIMILARITY_SETUPS
 from .geometry import Layout
 
 
@@ -56,7 +57,7 @@ class TaskSpec:
     score_key: str = "score"
     policy_overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
     train_overrides: dict[str, Any] = field(default_factory=dict)
-    setups: tuple[str, ...] = ("original", "R", "S", "S_uniform", "P", "RSP", "RSP_uniform")
+    setups: tuple[str, ...] = tuple(OOD_SETUPS)
 
     def check_setups(self, setups) -> None:
         """Raise a ValueError naming the supported setups if any of ``setups`` is not one of them."""
@@ -151,7 +152,7 @@ def _pusht() -> TaskSpec:
         score_key="max_score",
         policy_overrides={"equibot": dict(common, knn=8), "dp": dict(common)},
         # lr 1e-3: at 1e-4 nothing was learned in 12,000 steps; at 1e-3 DP reaches 0.59 in 16,000
-        # (experiments/pusht/README.md, pilot learning curves).
+        # (experiments/pusht/diagnostics/README.md, "How the setting was found").
         train_overrides=dict(batch_size=64, lr=1e-3, warmup_steps=200),
     )
 
@@ -192,7 +193,7 @@ def _robomimic_task(name: str) -> TaskSpec:
         policy_overrides={"equibot": dict(common), "dp": dict(common)},
         train_overrides=dict(batch_size=32, lr=1e-4, warmup_steps=200),
         # rigid motions and uniform scale of the whole scene only (see equibot.envs.robomimic)
-        setups=("original", "R", "P", "S_uniform", "RSP_uniform"),
+        setups=SIMILARITY_SETUPS,
     )
 
 
@@ -207,7 +208,11 @@ def _square() -> TaskSpec:
 
 
 def _mobile_task(name: str, module: str, env_class: str) -> TaskSpec:
-    """A mobile bimanual PyBullet task (``equibot.envs.mobile``): two arms, 1024-point object cloud."""
+    """A mobile bimanual PyBullet task (``equibot.envs.mobile``): two arms, 1024-point object cloud.
+
+    The environment and the waypoint-following demonstrator (``equibot.experts.mobile``) are
+    independent modules; this registry entry is where they meet.
+    """
     import importlib
 
     mod = importlib.import_module(f"equibot.envs.mobile.{module}")
@@ -216,11 +221,16 @@ def _mobile_task(name: str, module: str, env_class: str) -> TaskSpec:
     def make_env(scene=None, render_mode=None):
         return env_cls(scene=scene, num_points=1024, render_mode=render_mode)
 
+    def generate_episode(seed: int) -> dict:
+        from .experts.mobile import generate_episode as expert_episode
+
+        return expert_episode(env_cls, seed, num_points=1024)
+
     common = dict(noise_scheduler="ddim", num_inference_steps=8)
     return TaskSpec(
         name=name,
         make_env=make_env,
-        generate_episode=mod.generate_episode,
+        generate_episode=generate_episode,
         state_layout=mod.STATE_LAYOUT,
         action_layout=mod.ACTION_LAYOUT,
         num_points=1024,  # the paper's setting for the mobile tasks

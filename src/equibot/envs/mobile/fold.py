@@ -38,7 +38,6 @@ from equibot.envs.mobile.base import (
 
 __all__ = [
     "ClothFoldingEnv",
-    "generate_episode",
     "CLOTH_SIZE",
     "CLOTH_GRID",
     "CLOTH_PARAMS",
@@ -50,7 +49,7 @@ __all__ = [
 
 #: Canonical cloth side (m), as the paper.
 CLOTH_SIZE = 0.275
-#: Vertices per cloth side (225 nodes: about 4 ms per physics step on one core).
+#: Vertices per cloth side (225 nodes; step times: ``benchmarks/results-mobile-envs.md``).
 CLOTH_GRID = 15
 #: The reference's soft-body parameters for the folding cloth (``p.loadSoftBody`` keywords).
 CLOTH_PARAMS = dict(
@@ -182,11 +181,3 @@ class ClothFoldingEnv(MobileBimanualEnv):
             Waypoint(lay, free, 0.1),  # release
             Waypoint(lay + np.array([0.0, 0.0, 0.06]), free, 0.1),
         ]
-
-
-def generate_episode(seed: int) -> dict:
-    """One scripted Cloth Folding demonstration in the canonical scene (default 1024 points); see
-    :func:`equibot.experts.mobile.generate_episode` for the returned dict."""
-    from equibot.experts.mobile import generate_episode as _generate
-
-    return _generate(ClothFoldingEnv, seed)

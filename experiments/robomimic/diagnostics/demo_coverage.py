@@ -9,16 +9,15 @@ the success rate below / above the median distance. The data-efficiency claim sa
 non-equivariant policy needs demonstrations near every test scene; this measures whether that is
 where Diffusion Policy fails here.
 
-    python experiments/robomimic/demo_coverage.py --work runs/exp_robomimic_v2 \
+    python experiments/robomimic/diagnostics/demo_coverage.py --work runs/exp_robomimic_v2 \
         --runs can/dp_n25_s0 can/dp_n50_s0 can/equibot_n25_s0 can/equibot_n50_s0 \
-        --out experiments/robomimic/demo_coverage.json
+        --out experiments/robomimic/diagnostics/demo_coverage.json
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -77,7 +76,9 @@ def main() -> None:
     ap.add_argument("--runs", nargs="+", required=True, help="evaluated Can runs under --work, e.g. can/dp_n25_s0")
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args()
-    os.environ.setdefault("MUJOCO_GL", "egl")
+    from equibot.runtime import use_offscreen_rendering
+
+    use_offscreen_rendering()  # MUJOCO_GL=egl unless set: the Robomimic tasks render offscreen
     runs = [args.work / r for r in args.runs]
     for run in runs:
         if not (run / "eval" / "original.json").is_file():

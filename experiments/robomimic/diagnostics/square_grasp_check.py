@@ -21,12 +21,12 @@ store, the angular-velocity norms of its actions (percentiles) and the first yaw
 the current :class:`~equibot.experts.robomimic.SquareExpert`, whatever demonstrator a policy was
 trained on.
 
-    MUJOCO_GL=egl python experiments/robomimic/square_grasp_check.py \\
+    MUJOCO_GL=egl python experiments/robomimic/diagnostics/square_grasp_check.py \\
         --policy expert runs/exp_robomimic_v2/square/equibot_n25_s0/checkpoints/step_0008000 \\
         --seeds 0 1 2 3 4 100000 100001 100002 100003 100004 100005 \\
         --stores runs/exp_robomimic_v2/square_demos.zarr --out /tmp/square_grasp_check.json
 
-(the committed results and their commands: ``experiments/robomimic/README.md``, section Square).
+(the committed results and their commands: ``experiments/robomimic/diagnostics/README.md``).
 """
 
 from __future__ import annotations
@@ -55,8 +55,8 @@ def _scene(env) -> dict:
     nut = sim.model.body_name2id("SquareNut_main")
     handle = np.array(sim.data.site_xpos[sim.model.site_name2id("SquareNut_handle_site")], dtype=np.float64)
     r_nut = np.array(sim.data.body_xmat[nut], dtype=np.float64).reshape(3, 3)
-    grip = np.array(sim.data.site_xpos[env._eef_site], dtype=np.float64)
-    grip_yaw = _yaw(np.array(sim.data.site_xmat[env._eef_site], dtype=np.float64).reshape(3, 3))
+    grip = np.array(sim.data.site_xpos[env.eef_site_id], dtype=np.float64)
+    grip_yaw = _yaw(np.array(sim.data.site_xmat[env.eef_site_id], dtype=np.float64).reshape(3, 3))
     return {
         "grip_in_nut_frame_mm": (r_nut.T @ (grip - handle) * 1000.0).round(1).tolist(),
         "yaw_err_deg": round(float(np.degrees(_wrap(grip_yaw - (_yaw(r_nut) + np.pi / 2), np.pi))), 1),
