@@ -88,6 +88,20 @@ def train_overrides(args, method: str) -> list[str]:
     return out
 
 
+def git_commit() -> str | None:
+    """The checkout's commit (with ``+dirty`` when it has uncommitted changes), or None outside git."""
+    import subprocess
+
+    here = Path(__file__).parent
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here, capture_output=True,
+                               text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return head + ("+dirty" if dirty else "")
+
+
 def load_run_info(path: Path, settings: dict) -> dict:
     """``run_info.json`` (the earlier invocations' durations kept) updated with this invocation."""
     info = json.loads(path.read_text()) if path.exists() else {}
@@ -95,6 +109,7 @@ def load_run_info(path: Path, settings: dict) -> dict:
         "command": "python " + " ".join(sys.argv),
         "machine": f"{platform.machine()} {platform.processor()}, {os.cpu_count()} cores, Python {platform.python_version()}",
         "date": datetime.now(timezone.utc).strftime("%Y-%m-%d"),
+        "git_commit": git_commit(),
         "settings": settings,
     })
     info.setdefault("durations_s", {})
