@@ -291,6 +291,88 @@ def cmd_serve(a: argparse.Namespace) -> None:
         print(f"stopped after {server.requests} requests", flush=True)
 
 
+# ------------------------------------------------------------------------------------- human demos
+def _synth_worker(args: tuple[str, str, int, str | None, int | None]) -> dict:
+    from .human_demos.synthetic import synthesize_recording
+
+    out, task, seed, setup, horizon = args
+    tmp = Path(out).with_name(Path(out).name + ".tmp")
+    import shutil
+
+    shutil.rmtree(tmp, ignore_errors=True)
+    info = synthesize_recording(tmp, seed=seed, task=task, scene=None if setup in (None, "original") else setup, horizon=horizon)
+    if info["success"]:
+        os.replace(tmp, out)
+    else:
+        shutil.rmtree(tmp, ignore_errors=True)
+    info["seed"], info["path"] = seed, str(out)
+    return info
+
+
+def cmd_human_demos(a: argparse.Namespace) -> None:
+    """`equibot human-demos process | check | synthesize` (docs/human-demos.md)."""
+    if a.hd_command == "process":
+        from .human_demos.alignment import AlignmentConfig
+        from .human_demos.perception import DepthSegmenter, PrecomputedMasks
+        from .human_demos.pipeline import ProcessConfig, process_recordings
+
+        seg = PrecomputedMasks() if a.segmenter == "masks" else DepthSegmenter(min_height=a.min_height)
+        cfg = ProcessConfig(control_hz=a.control_hz, bad_frames=a.bad_frames, max_gap_s=a.max_gap,
+                            alignment=AlignmentConfig(mode=a.alignment, with_scale=not a.no_scale),
+                            hand_radius=a.hand_radius)
+        summary = process_recordings(a.recordings, a.task, Path(a.out), seg, config=cfg, progress=not a.quiet,
+                                     log=None if a.quiet else (lambda m: print(m, flush=True)))
+        tot = summary["totals"]
+        res = tot["residual_rms_median"]
+        print(f"{a.out}: {summary['episodes']} episodes ({len(summary['processed'])} new, {len(summary['skipped'])} "
+              f"already there, {len(summary['failed'])} failed); new: {tot['frames_kept']}/{tot['frames']} frames "
+              f"fitted, {tot['frames_interpolated']} interpolated, {tot['steps']} steps, median alignment residual "
+              + (f"{1000 * res:.1f} mm" if res is not None else "n/a"))
+        if a.summary:
+            from .io import atomic_write_bytes
+
+            atomic_write_bytes(Path(a.summary), json.dumps(summary, indent=2, default=str).encode())
+        if summary["failed"]:
+            for f in summary["failed"]:
+                print(f"equibot human-demos: {f['recording']}: {f['error']}", file=sys.stderr)
+            sys.exit(1)
+    elif a.hd_command == "check":
+        from .human_demos.visualize import check_picture, check_video
+
+        out = check_picture(a.recording, a.out, frame=a.frame, segmenter=a.segmenter)
+        print(f"wrote {out}")
+        if a.video:
+            print(f"wrote {check_video(a.recording, a.video, segmenter=a.segmenter)}")
+    elif a.hd_command == "synthesize":
+        import multiprocessing as mp
+
+        from .human_demos.recording import is_recording
+
+        out = Path(a.out)
+        out.mkdir(parents=True, exist_ok=True)
+        have = sorted(p for p in out.iterdir() if is_recording(p))
+        seeds = [int(p.name.rsplit("seed", 1)[1]) for p in have if "seed" in p.name]
+        next_seed = max(seeds) + 1 if seeds else a.seed
+        need = a.num - len(have)
+        if need <= 0:
+            print(f"{out}: {len(have)} recordings already; nothing to do")
+            return
+        attempts, made = 0, 0
+        jobs = ((str(out / f"{a.task}_seed{s:04d}"), a.task, s, a.setup, a.horizon) for s in range(next_seed, next_seed + 3 * need + 5))
+        with mp.get_context("spawn").Pool(max(1, a.workers)) as pool:
+            for info in pool.imap(_synth_worker, jobs):
+                attempts += 1
+                made += int(info["success"])
+                print(f"seed {info['seed']}: {info['frames']} frames, score {info['score']:.3f}, "
+                      f"{'kept' if info['success'] else 'failed, dropped'} ({info['seconds']:.0f} s)", flush=True)
+                if made >= need:
+                    pool.terminate()
+                    break
+        print(f"{out}: {len(have) + made} recordings ({made} new of {attempts} attempts)")
+        if made < need:
+            raise SystemExit(f"only {made} of {need} demonstrations succeeded; run the command again")
+
+
 # ------------------------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
     from .tasks import METHODS, task_names
@@ -379,6 +461,41 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--max-request-mb", type=int, default=16, help="largest request accepted, MiB (default 16)")
     sv.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
     sv.set_defaults(func=cmd_serve)
+
+    hd = sub.add_parser("human-demos", help="RGB-D recordings of human demonstrations -> training data (docs/human-demos.md)")
+    hds = hd.add_subparsers(dest="hd_command", required=True)
+    hp = hds.add_parser("process", help="process recordings into an episode store for a task (resumable)")
+    hp.add_argument("recordings", nargs="+", help="recording directories, or folders of them")
+    hp.add_argument("--task", required=True, choices=task_names(), help="the task whose layouts the demos fill (e.g. fold)")
+    hp.add_argument("--out", required=True, help="episode store path (a .zarr directory); an existing one is continued")
+    hp.add_argument("--segmenter", choices=["masks", "depth"], default="masks",
+                    help="object pixels: the recordings' masks/ (default) or height above the floor from depth")
+    hp.add_argument("--min-height", type=float, default=0.012, help="depth segmenter: metres above the floor (default 0.012)")
+    hp.add_argument("--alignment", choices=["frame", "episode"], default="frame",
+                    help="fit the hand detector's frame per frame (default) or once per recording")
+    hp.add_argument("--no-scale", action="store_true", help="rigid alignment (the detector's keypoints are metric)")
+    hp.add_argument("--bad-frames", choices=["interpolate", "drop"], default="interpolate",
+                    help="frames without a good hand fit: interpolate (default) or drop their control steps")
+    hp.add_argument("--max-gap", type=float, default=0.5, help="longest run of bad frames to interpolate, seconds (default 0.5)")
+    hp.add_argument("--hand-radius", type=float, default=0.03, help="cloud points this close to the hand's bones are removed (m)")
+    hp.add_argument("--control-hz", type=float, default=None, help="steps per second (default: the task's control rate)")
+    hp.add_argument("--summary", default=None, help="also write the summary (per-recording reports) to this JSON file")
+    hp.add_argument("--quiet", action="store_true", help="no progress bar or per-recording lines")
+    hc = hds.add_parser("check", help="draw a recording's check picture: cloud, aligned hand, gripper frame")
+    hc.add_argument("recording", help="recording directory")
+    hc.add_argument("--out", required=True, help="PNG to write")
+    hc.add_argument("--frame", type=int, default=None, help="frame to draw (default: the middle one)")
+    hc.add_argument("--video", default=None, help="also write every frame's overlay as an animated GIF here")
+    hc.add_argument("--segmenter", choices=["masks", "depth"], default="masks")
+    hy = hds.add_parser("synthesize", help="film a kinematic hand performing scripted demonstrations in simulation")
+    hy.add_argument("--task", default="fold", choices=["fold"], help="simulated task (fold: Cloth Folding)")
+    hy.add_argument("--num", type=int, default=15, help="successful recordings wanted (default 15, the paper's per task)")
+    hy.add_argument("--out", required=True, help="folder of recordings (continued if it has some)")
+    hy.add_argument("--seed", type=int, default=0, help="first environment seed (default 0)")
+    hy.add_argument("--setup", default=None, choices=SETUP_CHOICES, help="scene setup of the demonstrations (default original)")
+    hy.add_argument("--horizon", type=int, default=None, help="control steps per demonstration (default: the task's)")
+    hy.add_argument("--workers", type=int, default=2, help="parallel worker processes (default 2)")
+    hd.set_defaults(func=cmd_human_demos)
     return p
 
 

@@ -103,7 +103,7 @@ class DepthSegmenter:
         color / color_tolerance: optional RGB colour (0-255) the pixel must be within this distance of.
     """
 
-    def __init__(self, min_height: float = 0.004, floor_height: float = 0.0,
+    def __init__(self, min_height: float = 0.012, floor_height: float = 0.0,
                  box: tuple[Sequence[float], Sequence[float]] | None = None,
                  color: Sequence[float] | None = None, color_tolerance: float = 60.0):
         self.min_height = float(min_height)

@@ -80,7 +80,7 @@ class ProcessConfig:
     alignment: AlignmentConfig = field(default_factory=AlignmentConfig)
     gripper: GripperConfig = field(default_factory=GripperConfig)
     smoothing_sigma: float = 1.0
-    hand_radius: float = 0.02
+    hand_radius: float = 0.03
     bad_frames: str = "interpolate"
     max_gap_s: float = 0.5
     seed: int = 0
