@@ -290,6 +290,17 @@ def test_cli_process_and_check(synthetic, tmp_path, capsys):
     assert e.value.code == 2 and "not end-effector poses" in capsys.readouterr().err
 
 
+def test_cli_synthesize_is_resumable(tmp_path, capsys):
+    from equibot.cli import main
+
+    args = ["human-demos", "synthesize", "--num", "1", "--horizon", "2", "--keep-failed", "--workers", "1", "--out", str(tmp_path)]
+    main(args)
+    assert "seed 0: 7 frames" in capsys.readouterr().out
+    Recording.open(tmp_path / "fold_seed0000").validate()
+    main(args)
+    assert "1 recordings already; nothing to do" in capsys.readouterr().out
+
+
 # ---------------------------------------------------------------------------------- malformed recordings
 def _tiny(path: Path, T: int = 3, **kw) -> Path:
     h, w = 6, 8

@@ -292,16 +292,17 @@ def cmd_serve(a: argparse.Namespace) -> None:
 
 
 # ------------------------------------------------------------------------------------- human demos
-def _synth_worker(args: tuple[str, str, int, str | None, int | None]) -> dict:
+def _synth_worker(args: tuple[str, str, int, str | None, int | None, bool]) -> dict:
     from .human_demos.synthetic import synthesize_recording
 
-    out, task, seed, setup, horizon = args
+    out, task, seed, setup, horizon, keep_failed = args
     tmp = Path(out).with_name(Path(out).name + ".tmp")
     import shutil
 
     shutil.rmtree(tmp, ignore_errors=True)
     info = synthesize_recording(tmp, seed=seed, task=task, scene=None if setup in (None, "original") else setup, horizon=horizon)
-    if info["success"]:
+    info["kept"] = bool(info["success"] or keep_failed)
+    if info["kept"]:
         os.replace(tmp, out)
     else:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -358,13 +359,15 @@ def cmd_human_demos(a: argparse.Namespace) -> None:
             print(f"{out}: {len(have)} recordings already; nothing to do")
             return
         attempts, made = 0, 0
-        jobs = ((str(out / f"{a.task}_seed{s:04d}"), a.task, s, a.setup, a.horizon) for s in range(next_seed, next_seed + 3 * need + 5))
+        jobs = ((str(out / f"{a.task}_seed{s:04d}"), a.task, s, a.setup, a.horizon, a.keep_failed)
+                for s in range(next_seed, next_seed + 3 * need + 5))
         with mp.get_context("spawn").Pool(max(1, a.workers)) as pool:
             for info in pool.imap(_synth_worker, jobs):
                 attempts += 1
-                made += int(info["success"])
-                print(f"seed {info['seed']}: {info['frames']} frames, score {info['score']:.3f}, "
-                      f"{'kept' if info['success'] else 'failed, dropped'} ({info['seconds']:.0f} s)", flush=True)
+                made += int(info["kept"])
+                verdict = "kept" if info["success"] else ("failed, kept" if info["kept"] else "failed, dropped")
+                print(f"seed {info['seed']}: {info['frames']} frames, score {info['score']:.3f}, {verdict} "
+                      f"({info['seconds']:.0f} s)", flush=True)
                 if made >= need:
                     pool.terminate()
                     break
@@ -495,6 +498,7 @@ def build_parser() -> argparse.ArgumentParser:
     hy.add_argument("--setup", default=None, choices=SETUP_CHOICES, help="scene setup of the demonstrations (default original)")
     hy.add_argument("--horizon", type=int, default=None, help="control steps per demonstration (default: the task's)")
     hy.add_argument("--workers", type=int, default=2, help="parallel worker processes (default 2)")
+    hy.add_argument("--keep-failed", action="store_true", help="keep demonstrations that did not succeed (short smoke tests)")
     hd.set_defaults(func=cmd_human_demos)
     return p
 
