@@ -187,6 +187,9 @@ def test_pipeline_recovers_the_true_gripper_trajectory(synthetic):
     assert r["frames"] == 19 and r["steps"] == len(ep.state) == 7
     assert r["frames_fit_ok"] + r["frames_flagged"] == 19 and r["frames_interpolated"] > 0  # the dropped detections
     assert r["residual_rms_median"] < 0.01
+    assert len(r["residual_mm_per_frame"]) == 19 and len(r["flagged_frames"]) == r["frames_flagged"]
+    assert all(not ok or res < 10.0 for row_r, row_ok in zip(r["residual_mm_per_frame"], r["fit_ok_per_frame"])
+               for res, ok in zip(row_r, row_ok))
     # gravity from the extrinsics, unit rotation columns
     st = ep.state.reshape(7, 2, 13)
     assert np.allclose(st[..., 9:12], [0, 0, -1], atol=1e-6)
@@ -219,7 +222,8 @@ def test_episode_alignment_mode_and_drop_policy(synthetic):
 @pytest.mark.parametrize("segmenter", [PrecomputedMasks(), DepthSegmenter()], ids=["masks", "depth"])
 def test_the_hands_fingers_are_not_in_the_object_cloud(synthetic, segmenter):
     """No pixel of the rendered hand reaches the cloud, with the segmentation buffer's masks and
-    with the depth segmenter (which sees the hand: the aligned hand's points are removed)."""
+    with the depth segmenter (which sees the hand: the aligned hand's points are removed); no
+    robot is in the images."""
     path, truth, _ = synthetic
     rec = Recording.open(path)
     al = align_hands(rec, PrecomputedKeypoints())
@@ -230,6 +234,8 @@ def test_the_hands_fingers_are_not_in_the_object_cloud(synthetic, segmenter):
         assert len(pts) > (1000 if isinstance(segmenter, PrecomputedMasks) else -1)
         assert (mask & hand).sum() == 0, f"frame {i}: {(mask & hand).sum()} hand pixels in the cloud"
         seen_by_segmenter += int((segmenter.segment(rec, i, rec.color(i), rec.depth(i)) & hand).sum())
+        # nothing else stands above the floor: the robots (whose bases stand 0.5 m outside the cloth) are never filmed
+        assert len(pts) == 0 or np.abs(pts[:, :2]).max() < 0.25
         checked += 1
     assert checked >= 8
     if isinstance(segmenter, DepthSegmenter):  # it does see the hand: the removal is what keeps it out

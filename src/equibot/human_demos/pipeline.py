@@ -343,6 +343,10 @@ def process_recording(rec: Recording | str | os.PathLike, state_layout: Layout, 
         "scale_median": float(np.nanmedian(al["scale"])),
         "clouds_borrowed": int(borrowed),
         "hand_pixels_removed": int(hand_removed),
+        "flagged_frames": [int(i) for i in np.flatnonzero(~frame_ok)],
+        # per frame and hand: inlier RMS of the fit in mm (None: no detection or no fit), and whether it was kept
+        "residual_mm_per_frame": [[None if not np.isfinite(r) else round(1000 * float(r), 2) for r in row] for row in al["rms"]],
+        "fit_ok_per_frame": al["ok"].tolist(),
     }
     return ProcessedEpisode(out_pc, state.astype(np.float32), action.astype(np.float32),
                             np.asarray(src_frames, np.int64), report)
