@@ -292,24 +292,6 @@ def cmd_serve(a: argparse.Namespace) -> None:
 
 
 # ------------------------------------------------------------------------------------- human demos
-def _synth_worker(args: tuple[str, str, int, str | None, int | None, bool]) -> dict:
-    from .human_demos.synthetic import synthesize_recording
-
-    out, task, seed, setup, horizon, keep_failed = args
-    tmp = Path(out).with_name(Path(out).name + ".tmp")
-    import shutil
-
-    shutil.rmtree(tmp, ignore_errors=True)
-    info = synthesize_recording(tmp, seed=seed, task=task, scene=None if setup in (None, "original") else setup, horizon=horizon)
-    info["kept"] = bool(info["success"] or keep_failed)
-    if info["kept"]:
-        os.replace(tmp, out)
-    else:
-        shutil.rmtree(tmp, ignore_errors=True)
-    info["seed"], info["path"] = seed, str(out)
-    return info
-
-
 def cmd_human_demos(a: argparse.Namespace) -> None:
     """`equibot human-demos process | check | synthesize` (docs/human-demos.md)."""
     if a.hd_command == "process":
@@ -348,10 +330,15 @@ def cmd_human_demos(a: argparse.Namespace) -> None:
         import multiprocessing as mp
 
         from .human_demos.recording import is_recording
+        from .human_demos.synthetic import synthesize_worker
 
         out = Path(a.out)
         out.mkdir(parents=True, exist_ok=True)
-        have = sorted(p for p in out.iterdir() if is_recording(p))
+        import shutil
+
+        for stale in out.glob("*.tmp"):  # left by an interrupted run
+            shutil.rmtree(stale, ignore_errors=True)
+        have = sorted(p for p in out.iterdir() if is_recording(p) and not p.name.startswith("."))
         seeds = [int(p.name.rsplit("seed", 1)[1]) for p in have if "seed" in p.name]
         next_seed = max(seeds) + 1 if seeds else a.seed
         need = a.num - len(have)
@@ -362,7 +349,7 @@ def cmd_human_demos(a: argparse.Namespace) -> None:
         jobs = ((str(out / f"{a.task}_seed{s:04d}"), a.task, s, a.setup, a.horizon, a.keep_failed)
                 for s in range(next_seed, next_seed + 3 * need + 5))
         with mp.get_context("spawn").Pool(max(1, a.workers)) as pool:
-            for info in pool.imap(_synth_worker, jobs):
+            for info in pool.imap(synthesize_worker, jobs):
                 attempts += 1
                 made += int(info["kept"])
                 verdict = "kept" if info["success"] else ("failed, kept" if info["kept"] else "failed, dropped")

@@ -359,7 +359,8 @@ def find_recordings(paths: Sequence[str | os.PathLike]) -> list[Path]:
         if is_recording(p):
             out.append(p)
         elif p.is_dir():
-            found = sorted(c for c in p.iterdir() if is_recording(c))
+            # hidden folders and *.tmp are recordings being written (write_recording, synthesize): not yet recordings
+            found = sorted(c for c in p.iterdir() if is_recording(c) and not c.name.startswith(".") and not c.name.endswith(".tmp"))
             if not found:
                 raise FileNotFoundError(f"{p} holds no recording (no meta.json in it or its sub-directories)")
             out.extend(found)

@@ -51,7 +51,7 @@ from ..geometry import random_rotation
 from .hand_to_eef import GripperConfig, hand_keypoints_from_eef
 from .recording import BONES, Intrinsics, write_recording
 
-__all__ = ["synthesize_recording", "SYNTHETIC_TASKS", "FPS"]
+__all__ = ["synthesize_recording", "synthesize_worker", "SYNTHETIC_TASKS", "FPS"]
 
 FPS = 15
 SYNTHETIC_TASKS = ("fold",)
@@ -256,3 +256,23 @@ def synthesize_recording(
     )
     return {"path": Path(path), "frames": T, "success": bool(truth["success"]), "score": float(truth["score"]),
             "seconds": time.perf_counter() - t0}
+
+
+def synthesize_worker(args: tuple[str, str, int, str | None, int | None, bool]) -> dict:
+    """One job of ``equibot human-demos synthesize`` (a pool worker): film ``(out, task, seed, setup,
+    horizon, keep_failed)`` into ``out + ".tmp"`` and rename it to ``out`` if the demonstration
+    succeeded (or ``keep_failed``); otherwise remove it. Returns the info of :func:`synthesize_recording`
+    with ``seed``, ``path`` and ``kept``."""
+    import shutil
+
+    out, task, seed, setup, horizon, keep_failed = args
+    tmp = Path(out).with_name(Path(out).name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    info = synthesize_recording(tmp, seed=seed, task=task, scene=None if setup in (None, "original") else setup, horizon=horizon)
+    info["kept"] = bool(info["success"] or keep_failed)
+    if info["kept"]:
+        os.replace(tmp, out)
+    else:
+        shutil.rmtree(tmp, ignore_errors=True)
+    info["seed"], info["path"] = seed, str(out)
+    return info
