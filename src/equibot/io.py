@@ -2,7 +2,9 @@
 
 Every write goes to a temporary file in the same directory, is flushed to disk, and is renamed
 over the target (``os.replace``), so readers see either the old or the new content, never a partial
-file, and a crash leaves the previous version intact.
+file, and a crash leaves the previous version intact. The file gets the permissions a plain
+``open(path, "w")`` would give it (``0o666`` less the process umask), not the temporary file's 0600,
+so collaborators who may read the directory may read the outputs.
 """
 
 from __future__ import annotations
@@ -22,6 +24,13 @@ class CheckpointError(ValueError):
     """A checkpoint directory is missing, truncated, corrupt, or does not match the policy."""
 
 
+def _umask() -> int:
+    """The process umask (read by setting and restoring it: POSIX has no read-only call)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 @contextlib.contextmanager
 def atomic_target(path: str | os.PathLike, suffix: str = ".tmp") -> Iterator[str]:
     """Yield a temporary path next to ``path``; on success it is fsynced and renamed over ``path``,
@@ -32,6 +41,8 @@ def atomic_target(path: str | os.PathLike, suffix: str = ".tmp") -> Iterator[str
     os.close(fd)
     try:
         yield tmp
+        # after the writer: some writers (safetensors) replace the file and give it their own mode
+        os.chmod(tmp, 0o666 & ~_umask())
         with open(tmp, "rb") as f:
             os.fsync(f.fileno())
         os.replace(tmp, path)

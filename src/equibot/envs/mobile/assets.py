@@ -11,10 +11,11 @@ from __future__ import annotations
 
 import hashlib
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from ...io import atomic_write_text
 
 __all__ = ["cache_dir", "cloth_grid_obj", "flap_box_urdf", "FLAP_NAMES"]
 
@@ -34,10 +35,7 @@ def _write_cached(text: str, stem: str, suffix: str) -> str:
     digest = hashlib.sha1(text.encode()).hexdigest()[:16]
     path = cache_dir() / f"{stem}-{digest}{suffix}"
     if not path.exists():
-        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=suffix + ".tmp")
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
+        atomic_write_text(path, text)
     return str(path)
 
 
