@@ -118,9 +118,10 @@ def train_run(task_name: str, method_name: str, data: Path, run_dir: Path, seed:
     from .data.windows import WindowDataset
     from .io import atomic_write_bytes
     from .tasks import build_policy, get_method, get_task
-    from .training import TrainConfig, Trainer
+    from .training import TrainConfig, Trainer, seed_everything
 
     task, method = get_task(task_name), get_method(method_name)
+    seed_everything(seed)  # before the policy exists: its initial weights come from this seed too
     policy = build_policy(task, method, **(policy_overrides or {}))
     cfg = policy.config
     episodes = list(range(num_demos)) if num_demos else None

@@ -63,7 +63,10 @@ class TrainConfig:
         lr, weight_decay, warmup_steps: AdamW and the cosine schedule with linear warm-up.
         grad_clip_norm: max global gradient norm (None: no clipping).
         ema_power / ema_max_decay: EMA schedule (see the module docstring).
-        seed: seeds python, numpy, torch, batch sampling, noise and point subsampling.
+        seed: seeds python, numpy, torch, batch sampling, noise and point subsampling. The
+            policy's initial weights are drawn when it is built, before the trainer exists: call
+            :func:`seed_everything` with the same seed before building it (``equibot train`` does),
+            and the same seed gives bit-identical checkpoints on the same machine.
         log_every / save_every: steps between metric lines / checkpoints (the last step always saves).
         state_every: steps between saved training states, for resuming (None: with every
             checkpoint). Smaller than ``save_every`` on long runs that may be killed: a training
@@ -143,6 +146,7 @@ def _adamw(params, lr: float, weight_decay: float) -> torch.optim.AdamW:
 
 
 def seed_everything(seed: int) -> None:
+    """Seed python's, numpy's and torch's global random generators (call it before building a policy)."""
     random.seed(seed)
     np.random.seed(seed % 2**32)
     torch.manual_seed(seed)
