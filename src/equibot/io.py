@@ -1,15 +1,22 @@
-"""Small file helpers shared across the package: atomic writes and safetensors I/O.
+"""Small file helpers shared across the package: atomic writes and integrity-checked safetensors I/O.
 
 Every write goes to a temporary file in the same directory, is flushed to disk, and is renamed
 over the target (``os.replace``), so readers see either the old or the new content, never a partial
 file, and a crash leaves the previous version intact. The file gets the permissions a plain
 ``open(path, "w")`` would give it (``0o666`` less the process umask), not the temporary file's 0600,
 so collaborators who may read the directory may read the outputs.
+
+Every safetensors file written here records a SHA-256 of its tensors (names, dtypes, shapes and
+bytes; :func:`tensor_digest`) in its metadata under ``"sha256"``, and :func:`load_safetensors`
+recomputes it: a file whose bytes were changed, even at the same size, is refused with a
+:class:`CheckpointError` instead of loading weights that would predict garbage (NaN actions). Files
+without the entry (written before it existed) load unchecked.
 """
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import os
 import tempfile
 from pathlib import Path
@@ -17,7 +24,11 @@ from typing import Iterator
 
 import torch
 from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors import safe_open
+from safetensors.torch import save_file
+
+#: The safetensors metadata key that holds :func:`tensor_digest` of the file's tensors.
+DIGEST_KEY = "sha256"
 
 
 class CheckpointError(ValueError):
@@ -58,20 +69,56 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
         f.write(data)
 
 
+def tensor_digest(tensors: dict[str, torch.Tensor]) -> str:
+    """SHA-256 (hex) of a set of tensors: every name, dtype, shape and the raw bytes, in name order."""
+    h = hashlib.sha256()
+    for name in sorted(tensors):
+        t = tensors[name].detach().cpu().contiguous()
+        h.update(f"{name}|{t.dtype}|{tuple(t.shape)}|".encode())
+        if t.numel():
+            h.update(t.reshape(-1).view(torch.uint8).numpy())  # a view: no copy of the weights
+    return h.hexdigest()
+
+
 def atomic_save_safetensors(tensors: dict[str, torch.Tensor], path: str | os.PathLike, metadata: dict[str, str] | None = None) -> None:
+    """Write ``tensors`` to a safetensors file atomically, with their :func:`tensor_digest` in the metadata."""
+    tensors = {k: v.detach().contiguous().cpu() for k, v in tensors.items()}
+    metadata = {**(metadata or {}), DIGEST_KEY: tensor_digest(tensors)}
     with atomic_target(path) as tmp:
-        save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, tmp, metadata=metadata)
+        save_file(tensors, tmp, metadata=metadata)
 
 
 def load_safetensors(path: Path, what: str = "weights") -> dict[str, torch.Tensor]:
+    """Load a safetensors file on the CPU, checking its recorded digest.
+
+    Raises:
+        CheckpointError: the file is missing, truncated or unreadable, or its tensors do not match
+            the digest recorded when it was written (corrupted or modified).
+    """
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{what} file {path} does not exist; the checkpoint is incomplete (was saving interrupted?)")
     try:
-        return load_file(str(path), device="cpu")
-    except (SafetensorError, OSError, ValueError) as e:
+        with safe_open(str(path), framework="pt", device="cpu") as f:
+            recorded = (f.metadata() or {}).get(DIGEST_KEY)
+            tensors = {k: f.get_tensor(k) for k in f.keys()}
+    except (SafetensorError, OSError, ValueError, RuntimeError) as e:
         raise CheckpointError(f"{what} file {path} is truncated or corrupt ({e}); re-save or re-download it") from e
+    if recorded is not None and tensor_digest(tensors) != recorded:
+        raise CheckpointError(
+            f"{what} file {path} is corrupt: its tensors do not match the SHA-256 recorded when it was saved "
+            "(its bytes were changed after saving); re-save or re-download it, or use another checkpoint"
+        )
+    return tensors
 
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """SHA-256 (hex) of a file's bytes, read in 1 MiB blocks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def atomic_write_text(path: Path, text: str) -> None:
