@@ -50,3 +50,11 @@ def test_the_same_command_twice_gives_bit_identical_checkpoints(demos, tmp_path)
                        check=True, env=env, capture_output=True)
     a, b = _digest(tmp_path / "a"), _digest(tmp_path / "b")
     assert a and a == b
+
+
+@pytest.mark.parametrize("num", ["100", "0"])
+def test_asking_for_more_demos_than_the_store_holds_says_how_many_it_holds(demos, tmp_path, capsys, num):
+    err = _error(capsys, ["train", "--task", "pusht", "--method", "dp", "--data", str(demos), "--run", str(tmp_path / "r"),
+                          "--num-demos", num, *TINY])
+    assert f"--num-demos {num}, but the store {demos} holds 3 demonstrations" in err
+    assert not (tmp_path / "r").exists()  # nothing was written

@@ -389,3 +389,35 @@ def test_window_errors(tmp_path):
         ds.expect_layouts(other_state, other_action)
     with pytest.raises(StoreError, match=r"action layout"):
         ds.expect_layouts(STATE, other_action)
+
+
+# ---- integrity: damaged files are named, with the fix ------------------------------------------
+
+
+def _damage(path, how):
+    data = bytearray(path.read_bytes())
+    if how == "truncate":
+        data = data[: len(data) // 2]
+    else:  # overwritten at the same size: one flipped byte, which zstd decodes silently without its checksum
+        data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize("how", ["truncate", "overwrite"])
+@pytest.mark.parametrize("name", ["data/pc/c/0/0/0", "meta/episode_ends/c/0"])
+def test_a_damaged_chunk_is_reported_by_file_with_the_fix(tmp_path, name, how):
+    make_store(tmp_path / "s.zarr").close()
+    _damage(tmp_path / "s.zarr" / name, how)
+    with pytest.raises(StoreError, match=rf"corrupt: chunk file .*{name}.*regenerate it with `equibot demos"):
+        WindowDataset(tmp_path / "s.zarr", 2, 4)
+    with pytest.raises(StoreError, match=rf"chunk file .*{name}"):  # as `equibot demos` resuming would meet it
+        store = EpisodeStore.open(tmp_path / "s.zarr", "a")
+        store.verify()
+
+
+@pytest.mark.parametrize("name", ["zarr.json", "data/pc/zarr.json", "meta/episode_ends/zarr.json"])
+def test_a_truncated_metadata_file_is_reported_by_name(tmp_path, name):
+    make_store(tmp_path / "s.zarr").close()
+    _damage(tmp_path / "s.zarr" / name, "truncate")
+    with pytest.raises(StoreError, match=rf"metadata file .*{name} is not valid JSON.*regenerate it"):
+        EpisodeStore.open(tmp_path / "s.zarr")

@@ -62,6 +62,7 @@ def generate_demos(task_name: str, num: int, out: Path, workers: int = 2, seed_s
         if "episode_seed" not in store.extra_keys:
             store.close()
             raise ValueError(f"{out} was not written by `equibot demos` (it records no episode seeds); choose another --out")
+        store.verify()  # a damaged chunk is reported by name now, not as a codec error mid-append
         done = store.num_episodes
         seeds_done = store.load(["episode_seed"])["episode_seed"] if done else np.zeros(0, dtype=np.int64)
         next_seed = int(seeds_done.max()) + 1 if len(seeds_done) else seed_start
@@ -115,6 +116,7 @@ def train_run(task_name: str, method_name: str, data: Path, run_dir: Path, seed:
               compile: bool = False, state_every: int | None = None) -> dict:
     """Train one task x method run into ``run_dir`` (see :mod:`equibot.training` for its layout)."""
     from .data.augment import AugmentationConfig, AugmentedWindows
+    from .data.store import EpisodeStore
     from .data.windows import WindowDataset
     from .io import atomic_write_bytes
     from .tasks import build_policy, get_method, get_task
@@ -124,8 +126,14 @@ def train_run(task_name: str, method_name: str, data: Path, run_dir: Path, seed:
     seed_everything(seed)  # before the policy exists: its initial weights come from this seed too
     policy = build_policy(task, method, **(policy_overrides or {}))
     cfg = policy.config
+    store = EpisodeStore.open(data)
+    if num_demos is not None and not 1 <= num_demos <= store.num_episodes:
+        raise ValueError(
+            f"--num-demos {num_demos}, but the store {data} holds {store.num_episodes} demonstrations; ask for 1 to "
+            f"{store.num_episodes}, or add more with `equibot demos --task {task_name} --num {max(num_demos, 1)} --out {data}`"
+        )
     episodes = list(range(num_demos)) if num_demos else None
-    dataset = WindowDataset(data, cfg.obs_horizon, cfg.pred_horizon, num_points=cfg.num_points,
+    dataset = WindowDataset(store, cfg.obs_horizon, cfg.pred_horizon, num_points=cfg.num_points,
                             action_padding=task.action_padding, episodes=episodes, seed=seed)
     dataset.expect_layouts(task.state_layout, task.action_layout)
     aug = None

@@ -19,6 +19,14 @@ Group attributes: ``format`` (``"equibot.episodes"``), ``format_version``, ``sta
 (``{name: {"shape": [...], "dtype": "..."}}``) and ``generator`` (free-form, JSON-serialisable
 settings: generator name, its settings, seed, ...).
 
+Integrity
+---------
+Data chunks are zstd-compressed with zstd's content checksum (stores created before that read
+without it), so a truncated or overwritten chunk fails to decode instead of reading as wrong
+numbers. Every read goes through this class, which turns a chunk that cannot be decoded, or a
+``zarr.json`` that is not valid JSON, into a :class:`StoreError` naming the file and how to
+regenerate the store; a store is never repaired by guessing.
+
 Atomic appends
 --------------
 One process writes a store at a time (``open(path, "a")`` takes an exclusive ``flock`` on
@@ -54,6 +62,7 @@ from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 import zarr
+from zarr.codecs import ZstdCodec
 
 from equibot.geometry import Layout
 
@@ -125,6 +134,25 @@ def _chunk_frames(frame_shape: Sequence[int], itemsize: int) -> int:
     return int(max(1, min(_MAX_CHUNK_FRAMES, _CHUNK_BYTES // per_frame)))
 
 
+def _compressor() -> ZstdCodec:
+    """zstd with its content checksum: a damaged chunk fails to decode rather than reading as garbage."""
+    return ZstdCodec(level=0, checksum=True)
+
+
+def _bad_metadata(path: Path, name: str = "") -> Path | None:
+    """The first ``zarr.json`` from the group down to array ``name`` that is not valid JSON, if any."""
+    node = path
+    for part in ["", *[p for p in name.split("/") if p]]:
+        node = node / part if part else node
+        meta = node / "zarr.json"
+        if meta.is_file():
+            try:
+                json.loads(meta.read_bytes())
+            except (ValueError, UnicodeDecodeError):
+                return meta
+    return None
+
+
 def _committed_prefix(ends: np.ndarray) -> int:
     """Length of the longest prefix of ``ends`` that is strictly increasing from a positive start."""
     if len(ends) == 0:
@@ -134,6 +162,28 @@ def _committed_prefix(ends: np.ndarray) -> int:
     ok[1:] = ends[1:] > ends[:-1]
     bad = np.flatnonzero(~ok)
     return int(bad[0]) if len(bad) else len(ends)
+
+
+def _corrupt_metadata_error(meta: Path, store: Path, exc: BaseException) -> "StoreError":
+    return StoreError(
+        f"the episode store at {store} is corrupt: its metadata file {meta} is not valid JSON ({exc}); "
+        + _regenerate_corrupt(store)
+    )
+
+
+def _regenerate_corrupt(path: Path) -> str:
+    return (f"move {path} aside and regenerate it with `equibot demos --task TASK --num N --out {path}` "
+            "(or re-create it with EpisodeStore.create)")
+
+
+def _open_group(path: Path, mode: str) -> zarr.Group:
+    try:
+        return zarr.open_group(str(path), mode="r" if mode == "r" else "r+")
+    except (ValueError, UnicodeDecodeError) as exc:
+        bad = _bad_metadata(path)
+        if bad is None:
+            raise
+        raise _corrupt_metadata_error(bad, path, exc) from None
 
 
 def _as_layout(layout: Layout | Sequence[Any], what: str) -> Layout:
@@ -251,8 +301,10 @@ class EpisodeStore:
                 chunks=(_chunk_frames(shape, dtype.itemsize), *shape),
                 dtype=dtype,
                 fill_value=0,
+                compressors=_compressor(),
             )
-        group.create_array("meta/episode_ends", shape=(0,), chunks=(_ENDS_CHUNK,), dtype=np.int64, fill_value=0)
+        group.create_array("meta/episode_ends", shape=(0,), chunks=(_ENDS_CHUNK,), dtype=np.int64, fill_value=0,
+                           compressors=_compressor())
         group.attrs.update(attrs)  # written last: a store without attributes was never finished
         return cls.open(path, mode="a")
 
@@ -273,7 +325,7 @@ class EpisodeStore:
             raise StoreError(f"{path} is not a zarr v3 group (no zarr.json); {REGENERATE}")
         lock_fd = cls._acquire_lock(path) if mode == "a" else None
         try:
-            group = zarr.open_group(str(path), mode="r" if mode == "r" else "r+")
+            group = _open_group(path, mode)
             return cls(path, group, mode, lock_fd)
         except BaseException:
             cls._release_lock(lock_fd)
@@ -376,12 +428,36 @@ class EpisodeStore:
             arr = self._group[name]
         except KeyError:
             raise StoreError(f"the episode store at {self.path} has no array {name!r}; {REGENERATE}") from None
+        except (ValueError, UnicodeDecodeError) as exc:
+            bad = _bad_metadata(self.path, name)
+            if bad is None:
+                raise
+            raise _corrupt_metadata_error(bad, self.path, exc) from None
         if not isinstance(arr, zarr.Array):
             raise StoreError(f"the episode store at {self.path}: {name!r} is not an array; {REGENERATE}")
         return arr
 
+    def _read(self, name: str, arr: zarr.Array, start: int = 0, stop: int | None = None) -> np.ndarray:
+        """``arr[start:stop]`` (frames), or a :class:`StoreError` naming the chunk file that cannot be decoded."""
+        stop = arr.shape[0] if stop is None else stop
+        try:
+            return np.asarray(arr[start:stop])
+        except Exception as exc:  # noqa: BLE001  (codec errors have no common type)
+            step = arr.chunks[0]
+            for c in range(start // step, -(-stop // step)):
+                try:
+                    arr[c * step : min((c + 1) * step, arr.shape[0])]
+                except Exception:  # noqa: BLE001
+                    key = arr.metadata.chunk_key_encoding.encode_chunk_key((c, *[0] * (arr.ndim - 1)))
+                    chunk = self.path / name / key
+                    raise StoreError(
+                        f"the episode store at {self.path} is corrupt: chunk file {chunk} of {name} cannot be "
+                        f"read ({exc}); {_regenerate_corrupt(self.path)}"
+                    ) from None
+            raise
+
     def _read_committed_ends(self) -> np.ndarray:
-        raw = np.asarray(self._ends_arr[:], dtype=np.int64)
+        raw = np.asarray(self._read("meta/episode_ends", self._ends_arr), dtype=np.int64)
         ends = raw[: _committed_prefix(raw)]
         total = int(ends[-1]) if len(ends) else 0
         for key, arr in self._arrays.items():
@@ -398,7 +474,7 @@ class EpisodeStore:
             for f in files:
                 if _PARTIAL.search(f):
                     Path(root, f).unlink(missing_ok=True)
-        raw = np.asarray(self._ends_arr[:], dtype=np.int64)
+        raw = np.asarray(self._read("meta/episode_ends", self._ends_arr), dtype=np.int64)
         n = _committed_prefix(raw)
         if n < len(raw):
             self._ends_arr.resize((n,))
@@ -475,7 +551,7 @@ class EpisodeStore:
     def episode(self, i: int) -> dict[str, np.ndarray]:
         """Episode ``i`` as numpy arrays: ``pc`` [T, N, 3], ``state`` [T, S], ``action`` [T, A], extras [T, ...]."""
         start, end = self.episode_range(i)
-        return {k: np.asarray(arr[start:end]) for k, arr in self._arrays.items()}
+        return {k: self._read(f"data/{k}", arr, start, end) for k, arr in self._arrays.items()}
 
     def __iter__(self) -> Iterator[dict[str, np.ndarray]]:
         for i in range(self.num_episodes):
@@ -488,11 +564,23 @@ class EpisodeStore:
         if missing:
             raise KeyError(f"the store has no data keys {missing}; its keys are {list(self.keys)}")
         end = self.num_frames
-        return {k: np.asarray(self._arrays[k][:end]) for k in keys}
+        return {k: self._read(f"data/{k}", self._arrays[k], 0, end) for k in keys}
+
+    def verify(self) -> None:
+        """Read every committed frame of every array once, chunk by chunk.
+
+        Raises:
+            StoreError: naming the first chunk file that cannot be decoded.
+        """
+        end = self.num_frames
+        for key, arr in self._arrays.items():
+            step = arr.chunks[0]
+            for start in range(0, end, step):
+                self._read(f"data/{key}", arr, start, min(start + step, end))
 
     def refresh(self) -> None:
         """Re-read ``episode_ends`` (a reader following a store that another process appends to)."""
-        self._group = zarr.open_group(str(self.path), mode="r" if self.mode == "r" else "r+")
+        self._group = _open_group(self.path, self.mode)
         self._validate()
         self._ends = self._read_committed_ends()
 

@@ -98,7 +98,8 @@ class WindowDataset(Dataset):
                 raise ValueError("episodes is empty; choose at least one episode (or None for all)")
             bad = [e for e in chosen if not 0 <= e < n_store]
             if bad:
-                raise IndexError(f"episode indices {bad} are out of range; the store at {store.path} has {n_store} episodes (0..{n_store - 1})")
+                shown = f"{bad}" if len(bad) <= 5 else f"[{', '.join(map(str, bad[:5]))}, ...] ({len(bad)} indices)"
+                raise IndexError(f"episode indices {shown} are out of range; the store at {store.path} has {n_store} episodes (0..{n_store - 1})")
             if len(set(chosen)) != len(chosen):
                 raise ValueError(f"episodes {chosen} has repeated indices; each episode may be chosen once")
         self.episodes = chosen
