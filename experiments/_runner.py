@@ -74,6 +74,12 @@ def add_threads_option(ap) -> None:
                          "one more busy process slows its steps many times over")
 
 
+def resume_flag(run: Path) -> list[str]:
+    """``["--resume"]`` when ``run`` already holds a run (continue it), else ``[]`` (start it):
+    ``equibot train --resume`` refuses a directory without a run."""
+    return ["--resume"] if (Path(run) / "run.json").is_file() else []
+
+
 def train_overrides(args, method: str) -> list[str]:
     """``equibot train`` options for ``method`` from the options of :func:`add_training_options` (none: the task's)."""
     out = []

@@ -40,7 +40,8 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from _runner import (
-    EQUIBOT, add_threads_option, add_training_options, forward_stop_signals, load_run_info, save_run_info, sh, train_overrides,
+    EQUIBOT, add_threads_option, add_training_options, forward_stop_signals, load_run_info, resume_flag, save_run_info, sh,
+    train_overrides,
     training_seconds,
 )
 
@@ -250,7 +251,8 @@ def main() -> None:
         task, m, n, s = key
         t = time.perf_counter()
         cmd = ["train", "--task", task, "--method", m, "--data", str(data[task]), "--run", str(runs[key]),
-               "--num-demos", str(n), "--seed", str(s), "--steps", str(args.steps), "--resume", *train_overrides(args, m)]
+               "--num-demos", str(n), "--seed", str(s), "--steps", str(args.steps), *resume_flag(runs[key]),
+               *train_overrides(args, m)]
         sh(EQUIBOT + cmd, log, args.threads)
         return key, time.perf_counter() - t
 

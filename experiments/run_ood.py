@@ -30,7 +30,8 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from _runner import (
-    EQUIBOT, add_threads_option, add_training_options, forward_stop_signals, load_run_info, save_run_info, sh, train_overrides,
+    EQUIBOT, add_threads_option, add_training_options, forward_stop_signals, load_run_info, resume_flag, save_run_info, sh,
+    train_overrides,
     training_seconds,
 )
 
@@ -79,7 +80,7 @@ def main() -> None:
         run = runs[key]
         t = time.perf_counter()
         sh(exe + ["train", "--task", args.task, "--method", m, "--data", str(data), "--run", str(run), "--seed", str(s),
-                  "--steps", str(args.steps), "--resume", *train_overrides(args, m)], log, args.threads)
+                  "--steps", str(args.steps), *resume_flag(run), *train_overrides(args, m)], log, args.threads)
         return key, time.perf_counter() - t
 
     def evaluate(key):

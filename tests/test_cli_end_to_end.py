@@ -64,7 +64,7 @@ def test_train_eval_report(demos, tmp_path, method, capsys):
     # the same command with --resume on a finished run trains nothing and says so
     main(["train", "--task", "pusht", "--method", method, "--data", str(demos), "--run", str(run), "--steps", "3",
           "--batch-size", "4", "--resume"])
-    assert "already trained to step 3; nothing to do" in capsys.readouterr().out
+    assert "already finished (trained to step 3); nothing to do" in capsys.readouterr().out
     assert (run / "metrics.jsonl").read_text() == metrics
     main(["eval", "--run", str(run), "--setups", "original", "RSP", "--episodes", "2", "--workers", "1", "--videos", "1", "--max-steps", "24"])
     for setup in ("original", "RSP"):

@@ -37,6 +37,14 @@ def _error(capsys, argv) -> str:
     return err
 
 
+def _losses_of(text: str) -> list[tuple[int, float]]:
+    return [(m["step"], m["loss"]) for m in map(json.loads, text.splitlines())]
+
+
+def _losses(run: Path) -> list[tuple[int, float]]:
+    return _losses_of((run / "metrics.jsonl").read_text())
+
+
 def _digest(run: Path) -> dict[str, str]:
     return {str(p.relative_to(run)): hashlib.sha256(p.read_bytes()).hexdigest()
             for p in sorted(run.rglob("*.safetensors"))}
@@ -58,3 +66,58 @@ def test_asking_for_more_demos_than_the_store_holds_says_how_many_it_holds(demos
                           "--num-demos", num, *TINY])
     assert f"--num-demos {num}, but the store {demos} holds 3 demonstrations" in err
     assert not (tmp_path / "r").exists()  # nothing was written
+
+
+def test_a_non_empty_run_directory_needs_resume_or_overwrite(demos, tmp_path, capsys):
+    run = tmp_path / "r"
+    _train(demos, run, method="dp")
+    (run / "eval").mkdir()
+    (run / "eval" / "original.json").write_text("{}")  # an old evaluation of this run
+    before = _digest(run)
+    metrics = (run / "metrics.jsonl").read_text()
+    err = _error(capsys, ["train", "--task", "pusht", "--method", "dp", "--data", str(demos), "--run", str(run), *TINY])
+    assert "already holds a training run; continue it with --resume, replace it with --overwrite" in err
+    assert _digest(run) == before and (run / "metrics.jsonl").read_text() == metrics  # nothing lost or appended
+    _train(demos, run, "--overwrite", method="dp")
+    assert not (run / "eval").exists()  # the old model's scores went with it
+    assert _losses(run) == _losses_of(metrics)  # the same seed: the same run, logged once
+    # --overwrite never deletes a directory that is not a run
+    (tmp_path / "notes").mkdir()
+    (tmp_path / "notes" / "todo.txt").write_text("keep me")
+    err = _error(capsys, ["train", "--task", "pusht", "--method", "dp", "--data", str(demos), "--run", str(tmp_path / "notes"),
+                          "--overwrite", *TINY])
+    assert "holds files but no training run" in err and (tmp_path / "notes" / "todo.txt").read_text() == "keep me"
+
+
+def test_resume_refuses_what_is_not_this_run_and_names_the_difference(demos, tmp_path, capsys):
+    run = tmp_path / "r"
+    _train(demos, run, method="dp")
+    base = ["train", "--task", "pusht", "--data", str(demos), "--resume"]
+    cases = [
+        (["--method", "dp", "--run", str(tmp_path / "typo")], "cannot resume .*typo: it does not exist"),
+        (["--method", "equibot", "--run", str(run)], "it is a run with --method dp, not equibot; resume it with --method dp"),
+        (["--method", "dp", "--run", str(run), "--seed", "5"], "it is a run with --seed 0, not 5"),
+        (["--method", "dp", "--run", str(run), "--batch-size", "8"], r"batch_size=4 \(--batch-size\), not 8"),
+        (["--method", "dp", "--run", str(run), "--num-demos", "2"], "it is a run with --num-demos None, not 2"),
+    ]
+    for extra, message in cases:
+        assert __import__("re").search(message, _error(capsys, base + extra)), extra
+    # a changed layout (e.g. a task redefined between versions) is named
+    meta = json.loads((run / "run.json").read_text())
+    meta["policy_config"]["state_layout"] = meta["policy_config"]["state_layout"][:1]
+    (run / "run.json").write_text(json.dumps(meta))
+    assert "different layout 'state_layout'" in _error(capsys, base + ["--method", "dp", "--run", str(run)])
+
+
+def test_resume_of_a_finished_run_says_so_and_extends_only_when_asked(demos, tmp_path, capsys):
+    run = tmp_path / "r"
+    _train(demos, run, method="dp")
+    before = _digest(run)
+    capsys.readouterr()
+    main(["train", "--task", "pusht", "--method", "dp", "--data", str(demos), "--run", str(run), "--resume"])  # no --steps
+    out = capsys.readouterr().out
+    assert "already finished (trained to step 3); nothing to do" in out and "--steps N with N > 3" in out
+    assert _digest(run) == before
+    main(["train", "--task", "pusht", "--method", "dp", "--data", str(demos), "--run", str(run), "--resume", "--steps", "4"])
+    assert "extended the finished 3-step run" in capsys.readouterr().err
+    assert [step for step, _ in _losses(run)] == [3, 4]  # logged at each run end (log_every is 10)

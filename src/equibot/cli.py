@@ -110,22 +110,51 @@ def cmd_demos(a: argparse.Namespace) -> None:
 
 
 # ------------------------------------------------------------------------------------- train
-def train_run(task_name: str, method_name: str, data: Path, run_dir: Path, seed: int = 0, steps: int | None = None,
+def train_run(task_name: str, method_name: str, data: Path, run_dir: Path, seed: int | None = None, steps: int | None = None,
               num_demos: int | None = None, batch_size: int | None = None, resume: bool = False, lr: float | None = None,
               policy_overrides: dict | None = None, progress: bool = True, stop_after: int | None = None,
-              compile: bool = False, state_every: int | None = None) -> dict:
-    """Train one task x method run into ``run_dir`` (see :mod:`equibot.training` for its layout)."""
+              compile: bool = False, state_every: int | None = None, overwrite: bool = False) -> dict:
+    """Train one task x method run into ``run_dir`` (see :mod:`equibot.training` for its layout).
+
+    A new run needs an empty or absent ``run_dir``; ``resume`` continues the run there (settings
+    left None are taken from it; a finished run returns at once with ``"finished": True``);
+    ``overwrite`` first deletes the run there (see :mod:`equibot.rundir`). ``seed`` (default 0)
+    fixes everything: initial weights, batches, noise, point subsampling and augmentation.
+    Returns the trainer's result (:meth:`Trainer.train`) plus ``"seconds"``, ``"finished"``
+    (nothing was left to train) and ``"extended_from"`` (the finished run's steps when a resume
+    trains it further, else None).
+    """
     from .data.augment import AugmentationConfig, AugmentedWindows
     from .data.store import EpisodeStore
     from .data.windows import WindowDataset
     from .io import atomic_write_bytes
+    from .rundir import check_new_run, check_resume, check_resume_settings, clear_for_overwrite
     from .tasks import build_policy, get_method, get_task
     from .training import TrainConfig, Trainer, seed_everything
 
+    if resume and overwrite:
+        raise ValueError("--resume and --overwrite contradict each other: continue the run, or replace it")
+    run_dir = Path(run_dir)
     task, method = get_task(task_name), get_method(method_name)
+    plan = None
+    if resume:
+        # Settings left out are the run's own, so the same command with --resume continues exactly.
+        plan = check_resume(run_dir)
+        seed = plan.run.get("seed", 0) if seed is None else seed
+        num_demos = plan.run.get("num_demos") if num_demos is None else num_demos
+        steps = plan.train.get("steps") if steps is None else steps
+        batch_size = plan.train.get("batch_size") if batch_size is None else batch_size
+        lr = plan.train.get("lr") if lr is None else lr
+    elif not overwrite:
+        check_new_run(run_dir)
+    seed = 0 if seed is None else seed
     seed_everything(seed)  # before the policy exists: its initial weights come from this seed too
     policy = build_policy(task, method, **(policy_overrides or {}))
     cfg = policy.config
+    meta = {"task": task_name, "method": method_name, "data": str(data), "num_demos": num_demos, "seed": seed,
+            "augmentation": None, "policy_config": cfg.to_dict()}
+    if plan is not None:
+        check_resume(run_dir, json.loads(json.dumps(meta, default=list)))
     store = EpisodeStore.open(data)
     if num_demos is not None and not 1 <= num_demos <= store.num_episodes:
         raise ValueError(
@@ -140,6 +169,7 @@ def train_run(task_name: str, method_name: str, data: Path, run_dir: Path, seed:
     if method.augment:
         aug = AugmentationConfig.for_workspace(task.workspace_center, task.workspace_size)
         dataset = AugmentedWindows(dataset, aug, seed=seed)
+        meta["augmentation"] = aug.__dict__
     train_kw = dict(task.train_overrides)
     train_kw.update({k: v for k, v in dict(steps=steps, batch_size=batch_size, lr=lr).items() if v is not None})
     train_kw["seed"] = seed
@@ -147,29 +177,55 @@ def train_run(task_name: str, method_name: str, data: Path, run_dir: Path, seed:
     train_kw["save_every"] = max(1, train_kw.get("steps", 1000) // 5)
     train_kw["state_every"] = state_every
     tc = TrainConfig(**train_kw)
-    run_dir = Path(run_dir)
+    extended_from = None
+    if plan is not None:
+        check_resume_settings(run_dir, plan, tc.to_dict())
+        if plan.finished:
+            if tc.steps <= plan.step:
+                return {"step": plan.step, "losses": [], "last": {}, "stopped_by": None, "seconds": 0.0,
+                        "finished": True, "extended_from": None}
+            extended_from = int(plan.train["steps"])
+    if overwrite:
+        clear_for_overwrite(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    meta = {"task": task_name, "method": method_name, "data": str(data), "num_demos": num_demos, "seed": seed,
-            "augmentation": None if aug is None else aug.__dict__, "policy_config": cfg.to_dict()}
-    atomic_write_bytes(run_dir / "run.json", json.dumps(meta, indent=2, default=list).encode())
+    if plan is None:
+        atomic_write_bytes(run_dir / "run.json", json.dumps(meta, indent=2, default=list).encode())
     trainer = Trainer(policy, dataset, tc, run_dir, resume=resume, progress=progress)
     t0 = time.perf_counter()
     out = trainer.train(stop_after=stop_after)
     out["seconds"] = time.perf_counter() - t0
+    out["finished"] = False
+    out["extended_from"] = extended_from
     return out
 
 
 def cmd_train(a: argparse.Namespace) -> None:
+    _set_threads(a.threads)
     out = train_run(a.task, a.method, Path(a.data), Path(a.run), a.seed, a.steps, a.num_demos, a.batch_size, a.resume, a.lr,
-                    compile=a.compile, state_every=a.state_every)
+                    compile=a.compile, state_every=a.state_every, overwrite=a.overwrite)
+    if out["finished"]:
+        print(f"{a.run}: already finished (trained to step {out['step']}); nothing to do. To train it further, add "
+              f"--steps N with N > {out['step']} to this command: it continues from step {out['step']} with the "
+              "learning-rate schedule recomputed for N steps")
+        return
+    if out["extended_from"]:
+        print(f"{a.run}: extended the finished {out['extended_from']}-step run (its learning-rate schedule was recomputed "
+              f"for {out['step']} steps)", file=sys.stderr)
     if out["stopped_by"]:
         print(f"{a.run}: stopped by {out['stopped_by']} at step {out['step']}; its training state is saved, "
               "continue with the same command and --resume", file=sys.stderr)
         sys.exit(130 if out["stopped_by"] == "SIGINT" else 143)
-    if not out["losses"]:  # resumed at its last step: nothing was trained
-        print(f"{a.run}: already trained to step {out['step']}; nothing to do")
-        return
     print(f"{a.run}: trained to step {out['step']} (last loss {out['last']['loss']:.4f}, {out['seconds']:.0f} s)")
+
+
+def _set_threads(threads: int | None) -> None:
+    """Use ``threads`` torch threads (None: torch's default, every core)."""
+    if threads is not None:
+        if threads < 1:
+            raise ValueError(f"--threads {threads}: give a positive number of threads (one per core the process may use)")
+        import torch
+
+        torch.set_num_threads(threads)
 
 
 # ------------------------------------------------------------------------------------- eval / report
@@ -180,6 +236,7 @@ def cmd_eval(a: argparse.Namespace) -> None:
 
     import dataclasses
 
+    _set_threads(a.threads)
     for run in a.run:
         meta_path = Path(run) / "run.json"
         if not meta_path.is_file():
@@ -232,7 +289,7 @@ def cmd_quickstart(a: argparse.Namespace) -> None:
     runs = {}
     for method in ("equibot", "dp"):
         run = out / f"{method}_s0"
-        train_run("pusht", method, data, run, seed=0, steps=a.steps, resume=True)
+        train_run("pusht", method, data, run, seed=0, steps=a.steps, resume=(run / "run.json").is_file())
         evaluate_run(run, task, ["original", "RSP"], a.episodes, 1, num_workers=a.workers, num_videos=1)
         runs[method] = [run]
     md = write_results(aggregate(runs, ["original", "RSP"]), out / "report", title="Push T quickstart (CPU)")
@@ -281,12 +338,23 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--method", required=True, choices=sorted(METHODS), help="equibot, dp or dp_aug")
     t.add_argument("--data", required=True, help="episode store made by `equibot demos`")
     t.add_argument("--run", required=True, help="run directory (config, metrics.jsonl, checkpoints)")
-    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--seed", type=int, default=None,
+                   help="fixes initial weights, batches, noise, point subsampling and augmentation (default 0; with "
+                        "--resume, the run's)")
     t.add_argument("--steps", type=int, default=None, help="training steps (default: the task preset's)")
-    t.add_argument("--batch-size", type=int, default=None)
+    t.add_argument("--batch-size", type=int, default=None, help="global batch (default: the task preset's)")
     t.add_argument("--lr", type=float, default=None, help="peak learning rate (default: the task preset's)")
-    t.add_argument("--num-demos", type=int, default=None, help="train on the first K demonstrations only")
-    t.add_argument("--resume", action="store_true", help="continue from the run directory's latest training state")
+    t.add_argument("--num-demos", type=int, default=None, help="train on the first K demonstrations only (default: all)")
+    runs = t.add_mutually_exclusive_group()
+    runs.add_argument("--resume", action="store_true",
+                      help="continue the run in --run exactly (settings left out are the run's); refused if it holds "
+                           "no run or a run of another task, method, data or policy")
+    runs.add_argument("--overwrite", action="store_true",
+                      help="delete the run in --run first (checkpoints, metrics, eval/ results); without --resume "
+                           "or --overwrite a non-empty --run is refused")
+    t.add_argument("--threads", type=int, default=None, metavar="N",
+                   help="torch threads (default: one per core). Give each process its own cores: N processes "
+                        "side by side on C cores want --threads C/N each")
     t.add_argument("--state-every", type=int, default=None, metavar="N",
                    help="also save the training state (for --resume) every N steps; default: with each of the "
                         "5 checkpoints. Ctrl-C or SIGTERM always saves it before stopping")
@@ -303,7 +371,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--step", type=int, default=None, metavar="N",
                    help="evaluate only the checkpoint of training step N, into <run>/eval/step_<N>/ (an intermediate "
                         "look, e.g. a learning curve; the run's own eval/ files are left as they are)")
-    e.add_argument("--workers", type=int, default=2)
+    e.add_argument("--workers", type=int, default=2, help="environment worker processes (default 2; one per core)")
+    e.add_argument("--threads", type=int, default=None, metavar="N", help="torch threads of the policy (default: one per core)")
     e.add_argument("--videos", type=int, default=2, help="GIF rollouts to save per setup")
     e.add_argument("--max-steps", type=int, default=None, help="cap episodes at this many steps (smoke tests)")
     e.add_argument("--independent-noise", action="store_true",

@@ -214,7 +214,9 @@ class Trainer:
         dataset: the training windows; its horizons must match the policy config.
         config: :class:`TrainConfig`.
         run_dir: where metrics and checkpoints go.
-        resume: continue from ``run_dir/training_state/latest`` if it exists.
+        resume: continue from ``run_dir/training_state/latest`` if it exists (from step 0 if not),
+            dropping metric lines of steps after it. Refusing to mix runs in one directory is the
+            caller's job (:mod:`equibot.rundir`; ``equibot train`` does it).
     """
 
     def __init__(self, policy: DiffusionPolicyBase, dataset, config: TrainConfig, run_dir: str | os.PathLike,
@@ -263,9 +265,28 @@ class Trainer:
         self.step = 0
         if resume:
             self._load_training_state()
+            if self.is_main:
+                self._drop_metrics_after(self.step)
         self.model = self.accelerator.prepare_model(self.policy)
         self.progress = progress and self.is_main
         self._wandb = None
+
+    def _drop_metrics_after(self, step: int) -> None:
+        """Keep only the metric lines of steps up to ``step``: a run killed after its last saved
+        state logged steps that the resumed run trains (and logs) again."""
+        path = self.run_dir / "metrics.jsonl"
+        if not path.is_file():
+            return
+        lines = path.read_text().splitlines(keepends=True)
+        kept = []
+        for line in lines:
+            try:
+                if int(json.loads(line)["step"]) <= step:
+                    kept.append(line)
+            except (ValueError, KeyError, TypeError):
+                pass  # a torn last line
+        if len(kept) != len(lines):
+            atomic_write_bytes(path, "".join(kept).encode())
 
     # ------------------------------------------------------------------ data
     def _global_batch(self, step: int) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
