@@ -121,3 +121,24 @@ def test_resume_of_a_finished_run_says_so_and_extends_only_when_asked(demos, tmp
     main(["train", "--task", "pusht", "--method", "dp", "--data", str(demos), "--run", str(run), "--resume", "--steps", "4"])
     assert "extended the finished 3-step run" in capsys.readouterr().err
     assert [step for step, _ in _losses(run)] == [3, 4]  # logged at each run end (log_every is 10)
+
+
+def test_report_refuses_scores_of_a_checkpoint_that_is_gone(demos, tmp_path, capsys):
+    run = tmp_path / "r"
+    _train(demos, run, method="dp")
+    main(["eval", "--run", str(run), "--setups", "original", "--episodes", "1", "--workers", "1", "--videos", "0",
+          "--max-steps", "8"])
+    record = json.loads((run / "eval" / "original.json").read_text())
+    assert set(record["checkpoint_sha256"]) == {"step_0000003"}
+    report = ["report", "--runs", str(run), "--out", str(tmp_path / "rep"), "--setups", "original"]
+    main(report)
+    # the run is retrained in place (same step names, other weights): its old scores are refused
+    _train(demos, run, "--overwrite", "--seed", "1", method="dp")
+    (run / "eval").mkdir()
+    (run / "eval" / "original.json").write_text(json.dumps(record))
+    err = _error(capsys, report)
+    assert "scored checkpoint step_0000003" in err and "has been replaced since" in err and "re-run `equibot eval" in err
+    import shutil
+
+    shutil.rmtree(run / "checkpoints" / "step_0000003")
+    assert "which no longer exists" in _error(capsys, report)

@@ -15,8 +15,10 @@ Protocol (``reference-implementation.md`` §7.3, with fixed seeds):
 
 Files: ``run_dir/eval/<setup>.json`` (written atomically) holds ``{"format": "equibot-eval",
 "version": 1, "task", "setup", "seeds", "checkpoints", "sample_seed", "noise" ("paired" or
-"independent", see :func:`~equibot.evaluation.rollout.evaluate`), "episodes": [{"seed",
-"score", "success", "steps", "checkpoint"}, ...]}``; GIFs of the first ``num_videos`` seeds of the
+"independent", see :func:`~equibot.evaluation.rollout.evaluate`), "checkpoint_sha256" ({name: SHA-256
+of its ``model.safetensors``}), "episodes": [{"seed", "score", "success", "steps", "checkpoint"},
+...]}``. :func:`aggregate` refuses a file whose checkpoints no longer exist in the run or were
+replaced (another SHA-256): its scores belong to a model that is gone; GIFs of the first ``num_videos`` seeds of the
 newest evaluated checkpoint go to ``run_dir/eval/videos/<setup>_seed<seed>_score<score>.gif``.
 """
 
@@ -28,7 +30,7 @@ from pathlib import Path
 from typing import Sequence
 
 from ..tasks import TaskSpec
-from ..io import atomic_write_text
+from ..io import atomic_write_text, file_sha256
 from .rollout import evaluate
 from .stats import summarize
 
@@ -43,6 +45,13 @@ def list_checkpoints(run_dir: Path) -> list[Path]:
     the step is zero-padded, so name order is step order)."""
     root = Path(run_dir) / "checkpoints"
     return sorted(p for p in root.glob("step_*") if p.is_dir())
+
+
+def checkpoint_sha256(ckpt: Path) -> str:
+    """The SHA-256 of a checkpoint's weights file, what an evaluation record names it by."""
+    from ..policies.base import WEIGHTS_NAME
+
+    return file_sha256(Path(ckpt) / WEIGHTS_NAME)
 
 
 def eval_file(run_dir: Path, setup: str) -> Path:
@@ -118,6 +127,7 @@ def evaluate_run(
     from ..policies import load_policy
 
     policies = {}
+    hashes = {c.name: checkpoint_sha256(c) for c in ckpts}
     out: dict[str, list[dict]] = {}
     for setup in setups:
         if num_videos > 0 and video_dir.is_dir():
@@ -149,6 +159,7 @@ def evaluate_run(
             "setup": setup,
             "seeds": seeds,
             "checkpoints": [c.name for c in ckpts],
+            "checkpoint_sha256": hashes,
             "sample_seed": int(sample_seed),
             "noise": "paired" if paired_noise else "independent",
             "episodes": eps,
@@ -172,10 +183,29 @@ def _read_episodes(run_dir: Path, setup: str) -> tuple[list[dict], list[int]]:
     eps = data.get("episodes") if isinstance(data, dict) else data
     if not isinstance(eps, list) or not eps:
         raise ValueError(f"{path} holds no episodes; re-run `equibot eval --run {run_dir} --setups {setup}`")
+    _check_scored_checkpoints(run_dir, path, data, eps, setup)
     seeds = data.get("seeds") if isinstance(data, dict) else None
     if seeds is None:
         seeds = sorted({int(e["seed"]) for e in eps})
     return eps, [int(s) for s in seeds]
+
+
+def _check_scored_checkpoints(run_dir: Path, path: Path, data, eps: list[dict], setup: str) -> None:
+    """Raise unless every checkpoint that ``path`` scored is still in the run, unchanged."""
+    recorded = data.get("checkpoint_sha256", {}) if isinstance(data, dict) else {}
+    names = sorted({e["checkpoint"] for e in eps if "checkpoint" in e} | set(recorded))
+    for name in names:
+        ckpt = Path(run_dir) / "checkpoints" / name
+        problem = None
+        if not ckpt.is_dir():
+            problem = "no longer exists"
+        elif name in recorded and checkpoint_sha256(ckpt) != recorded[name]:
+            problem = "has been replaced since (its weights' SHA-256 differs)"
+        if problem:
+            raise ValueError(
+                f"{path} scored checkpoint {name} of {run_dir}, which {problem}: these scores belong to another "
+                f"model; re-run `equibot eval --run {run_dir} --setups {setup}`"
+            )
 
 
 def aggregate(runs: dict[str, Sequence[Path]], setups: Sequence[str]) -> dict:
