@@ -142,3 +142,64 @@ def test_report_refuses_scores_of_a_checkpoint_that_is_gone(demos, tmp_path, cap
 
     shutil.rmtree(run / "checkpoints" / "step_0000003")
     assert "which no longer exists" in _error(capsys, report)
+
+
+def _children(pid: int) -> set[int]:
+    """Environment workers of ``pid`` (spawned multiprocessing children)."""
+    try:
+        kids = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+    except OSError:
+        return set()
+    out = set()
+    for kid in kids:
+        try:
+            if b"spawn_main" in Path(f"/proc/{kid}/cmdline").read_bytes():
+                out.add(int(kid))
+        except OSError:
+            pass
+    return out
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc to find the workers")
+@pytest.mark.parametrize("signame, target", [("SIGINT", "group"), ("SIGTERM", "worker")])
+def test_an_interrupted_eval_keeps_its_finished_episodes_and_prints_one_line(demos, tmp_path, signame, target):
+    """Ctrl-C (SIGINT to the whole group) or SIGTERM to one worker alone, during the second checkpoint."""
+    import signal
+    import time
+
+    run = tmp_path / "r"
+    _train(demos, run, method="dp")
+    cmd = [sys.executable, "-m", "equibot.cli", "eval", "--run", str(run), "--setups", "original", "--episodes", "2",
+           "--checkpoints", "2", "--workers", "2", "--videos", "0", "--max-steps", "16"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    partial = run / "eval" / ".original.partial.json"
+    deadline = time.time() + 120
+    while not partial.exists() and time.time() < deadline:  # the first checkpoint's episodes are done ...
+        time.sleep(0.05)
+    first = _children(proc.pid)
+    second: set[int] = set()
+    while not second and time.time() < deadline:  # ... and the second checkpoint's workers are starting
+        second = _children(proc.pid) - first
+        time.sleep(0.02)
+    assert second, "the evaluation never started its second checkpoint's workers"
+    sig = getattr(signal, signame)
+    if target == "group":
+        os.killpg(proc.pid, sig)
+    else:
+        os.kill(min(second), sig)
+    _, err = proc.communicate(timeout=60)
+    err = err.decode()
+    lines = [line for line in err.replace("\r", "\n").splitlines() if line.strip() and "it/s" not in line and "s/it" not in line
+             and "%|" not in line]
+    assert proc.returncode == 128 + sig, err
+    assert lines == [f"equibot eval: interrupted by {signame}. Every finished episode is kept under <run>/eval/; "
+                     "the same command continues from them."], err
+    kept = json.loads(partial.read_text())["episodes"]
+    assert len(kept["step_0000002"]) == 2  # the first checkpoint evaluated (names are zero-padded steps)
+    if target == "group":  # the same command continues: the kept episodes are reused, the rest played
+        subprocess.run(cmd, env=env, check=True, capture_output=True, timeout=120)
+        record = json.loads((run / "eval" / "original.json").read_text())
+        assert [e["checkpoint"] for e in record["episodes"]] == ["step_0000002"] * 2 + ["step_0000003"] * 2
+        assert record["episodes"][:2] == [{**e, "checkpoint": "step_0000002"} for e in kept["step_0000002"].values()]
+        assert not partial.exists()

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -25,6 +26,7 @@ SETUP_CHOICES = ["original", "R", "S", "S_uniform", "P", "RSP", "RSP_uniform"]
 INTERRUPT_HINTS = {
     "demos": "Every finished episode is in the store; the same command continues from there.",
     "train": "The last saved training state is kept; the same command with --resume continues from it.",
+    "eval": "Every finished episode is kept under <run>/eval/; the same command continues from them.",
 }
 
 
@@ -406,12 +408,15 @@ def main(argv: list[str] | None = None) -> None:
             raise
         print(f"equibot {args.command}: error: {e}", file=sys.stderr)
         sys.exit(2)
-    except KeyboardInterrupt:
-        # `train` turns the first Ctrl-C into a clean stop itself; this is any other command, or a second Ctrl-C.
+    except KeyboardInterrupt as e:
+        # `train` turns the first Ctrl-C into a clean stop itself; this is any other command, a second
+        # Ctrl-C, or `eval` stopped by SIGINT / SIGTERM (EvaluationInterrupted carries the signal).
         if os.environ.get("EQUIBOT_DEBUG"):
             raise
-        print(f"equibot {args.command}: interrupted. {INTERRUPT_HINTS.get(args.command, '')}".rstrip(), file=sys.stderr)
-        sys.exit(130)
+        signum = getattr(e, "signum", signal.SIGINT)
+        print(f"equibot {args.command}: interrupted by {signal.Signals(signum).name}. "
+              f"{INTERRUPT_HINTS.get(args.command, '')}".rstrip(), file=sys.stderr)
+        sys.exit(128 + signum)
 
 
 if __name__ == "__main__":

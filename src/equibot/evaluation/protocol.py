@@ -88,6 +88,10 @@ def evaluate_run(
         "checkpoint"}`` (checkpoint: the directory name, e.g. ``"step_0020000"``), ordered by
         checkpoint, then seed.
 
+    Interrupted (Ctrl-C, SIGTERM: :class:`~equibot.evaluation.rollout.EvaluationInterrupted`), it
+    keeps every finished episode in ``eval/.<setup>.partial.json``; the same call continues from
+    them (a partial file made with other settings or checkpoints is ignored).
+
     With ``step``, only the checkpoint of that training step is evaluated (``num_checkpoints`` is
     ignored) and everything goes to ``run_dir/eval/step_<step>/`` instead, so an intermediate
     checkpoint can be looked at (a learning curve) without replacing the run's evaluation.
@@ -134,10 +138,21 @@ def evaluate_run(
             for old in video_dir.glob(f"{setup}_seed*.gif"):
                 old.unlink(missing_ok=True)
         eps: list[dict] = []
+        progress_file = eval_dir / f".{setup}.partial.json"
+        settings = {"task": task.name, "setup": setup, "seeds": seeds, "checkpoint_sha256": hashes,
+                    "sample_seed": int(sample_seed), "noise": "paired" if paired_noise else "independent",
+                    "max_episode_steps": int(task.max_episode_steps)}
+        kept = _read_partial(progress_file, settings)
         for ci, ckpt in enumerate(ckpts):
             if ckpt.name not in policies:
                 policies[ckpt.name] = load_policy(ckpt)
             newest = ci == len(ckpts) - 1
+            finished = kept.setdefault(ckpt.name, {})
+
+            def keep(result: dict, finished: dict = finished) -> None:
+                finished[str(result["seed"])] = result
+                atomic_write_text(progress_file, json.dumps({"settings": settings, "episodes": kept}) + "\n")
+
             res = evaluate(
                 policies[ckpt.name],
                 task,
@@ -150,6 +165,8 @@ def evaluate_run(
                 paired_noise=paired_noise,
                 progress=progress,
                 desc=f"{run_dir.name} {ckpt.name} {setup}",
+                done={int(seed): r for seed, r in finished.items()},
+                on_result=keep,
             )
             eps.extend({**r, "checkpoint": ckpt.name} for r in res)
         record = {
@@ -165,8 +182,21 @@ def evaluate_run(
             "episodes": eps,
         }
         atomic_write_text(eval_dir / f"{setup}.json", json.dumps(record, indent=1) + "\n")
+        progress_file.unlink(missing_ok=True)
         out[setup] = eps
     return out
+
+
+def _read_partial(path: Path, settings: dict) -> dict[str, dict[str, dict]]:
+    """The episodes an interrupted evaluation with the same ``settings`` finished, ``{checkpoint:
+    {seed: result}}`` (empty when there is none, or it was made with other settings)."""
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    if not isinstance(data, dict) or data.get("settings") != settings or not isinstance(data.get("episodes"), dict):
+        return {}
+    return data["episodes"]
 
 
 def _read_episodes(run_dir: Path, setup: str) -> tuple[list[dict], list[int]]:

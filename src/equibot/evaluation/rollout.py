@@ -41,6 +41,12 @@ Protocol of :func:`evaluate` (one call = one policy × one OOD setup × a list o
   ``info["success"]``; when the score is a best-over-the-episode value (``score_key ==
   "max_score"``, Diffusion Policy's Push T convention) it is "``info["success"]`` was reached at
   some step", which for Push T equals ``max_score >= 0.95``.
+* Interrupts: Ctrl-C or SIGTERM, whether it reaches this process, every process of the group
+  (a terminal's Ctrl-C) or one worker alone, stops the evaluation the same way: each worker
+  forwards the signal to this process and never prints a traceback, this process stops the
+  workers and raises :class:`EvaluationInterrupted`. Every episode finished by then has already
+  been passed to ``on_result``, so a caller that stores them (:func:`~equibot.evaluation.protocol.
+  evaluate_run`) loses nothing and continues with ``done=``.
 * Videos: the first ``num_videos`` seeds are built with ``render_mode="rgb_array"``; their frames
   (``env.render()`` after the reset and after every step) are written, inside the worker, to
   ``video_dir/<setup>_seed<seed>_score<score:.2f>.gif`` (Pillow, 100 ms per frame, looping).
@@ -48,8 +54,13 @@ Protocol of :func:`evaluate` (one call = one policy × one OOD setup × a list o
 
 from __future__ import annotations
 
+import contextlib
 import inspect
 import math
+import os
+import signal
+import threading
+import warnings
 from collections import deque
 from functools import partial
 from pathlib import Path
@@ -62,10 +73,105 @@ from gymnasium import spaces
 
 from ..tasks import TaskSpec
 
-__all__ = ["evaluate", "write_gif", "episode_streams", "subsample_cloud", "MAX_ENVS_PER_CHUNK"]
+__all__ = ["evaluate", "write_gif", "episode_streams", "subsample_cloud", "EvaluationInterrupted", "MAX_ENVS_PER_CHUNK"]
 
 #: At most this many environments (episodes) run at once; the policy batch is at most this large.
 MAX_ENVS_PER_CHUNK = 50
+
+
+# --------------------------------------------------------------------------------------------
+# Interrupts
+# --------------------------------------------------------------------------------------------
+
+_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+class EvaluationInterrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM stopped :func:`evaluate`; ``signum`` is the signal. Finished episodes
+    were passed to ``on_result`` before it was raised."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+class _Interrupts:
+    """While active (main thread only), the first SIGINT / SIGTERM raises
+    :class:`EvaluationInterrupted`; later ones (forwarded by workers while they are being stopped)
+    are ignored, and so is every signal once :meth:`stopping` was called (workers being stopped
+    after an error forward the SIGTERM that stops them). Inside :meth:`deferred` the first signal
+    is only recorded in ``signum`` (the caller raises once what the block creates, e.g. worker
+    processes, can be stopped)."""
+
+    def __init__(self) -> None:
+        self.enabled = threading.current_thread() is threading.main_thread()
+        self.signum: int | None = None
+        self._defer = self._stopping = False
+        self._previous: dict[int, Any] = {}
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.signum is None and not self._stopping:
+            self.signum = signum
+            if not self._defer:
+                raise EvaluationInterrupted(signum)
+
+    @contextlib.contextmanager
+    def deferred(self) -> Any:
+        self._defer = True
+        try:
+            yield
+        finally:
+            self._defer = False
+
+    def stopping(self) -> None:
+        self._stopping = True
+
+    def __enter__(self) -> "_Interrupts":
+        if self.enabled:
+            for sig in _STOP_SIGNALS:
+                self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+
+@contextlib.contextmanager
+def _signals_blocked() -> Any:
+    """Block SIGINT / SIGTERM in this thread meanwhile: processes spawned inside start with them
+    blocked (the mask is inherited), so a signal during a worker's start-up waits for
+    :func:`_worker_group` to install its handlers instead of killing it with a traceback."""
+    if not hasattr(signal, "pthread_sigmask"):  # pragma: no cover (Windows)
+        yield
+        return
+    from multiprocessing import resource_tracker
+
+    resource_tracker.ensure_running()  # its first start would unblock SIGINT / SIGTERM again
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, _STOP_SIGNALS)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def _worker_group(parent_pid: int, *args: Any) -> "_EnvGroup":
+    """Build an :class:`_EnvGroup`; in a worker process (not ``parent_pid``) first make SIGINT and
+    SIGTERM forward themselves to the parent (the one place that handles them), SIGTERM then ending
+    the worker quietly."""
+    if os.getpid() != parent_pid:
+
+        def forward(signum: int, frame: Any) -> None:
+            if os.getppid() == parent_pid:  # never signal whoever adopted an orphan
+                os.kill(parent_pid, signum)
+            if signum == signal.SIGTERM or os.getppid() != parent_pid:
+                os._exit(128 + signum)
+
+        for sig in _STOP_SIGNALS:
+            signal.signal(sig, forward)
+        if hasattr(signal, "pthread_sigmask"):
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, _STOP_SIGNALS)
+    return _EnvGroup(*args)
 
 
 # --------------------------------------------------------------------------------------------
@@ -284,6 +390,8 @@ def evaluate(
     *,
     chunk_size: int = MAX_ENVS_PER_CHUNK,
     paired_noise: bool = True,
+    done: dict[int, dict] | None = None,
+    on_result: Callable[[dict], None] | None = None,
 ) -> list[dict]:
     """Roll ``policy`` out for one episode per seed of ``task.make_env(scene=setup)`` (see the module
     docstring for the protocol).
@@ -307,6 +415,12 @@ def evaluate(
             docstring); needs ``policy.config.action_layout``, otherwise the noise is left as drawn.
         progress / desc: a tqdm bar over finished episodes.
         chunk_size: at most this many episodes run at once.
+        done: results of episodes already played (by seed), e.g. kept from an interrupted call:
+            they are returned as they are and not played again.
+        on_result: called with each episode's result as soon as it finishes (to store it).
+
+    Raises:
+        EvaluationInterrupted: SIGINT or SIGTERM reached this process or a worker (module docstring).
 
     Returns:
         One dict per seed, in the order of ``seeds``: ``{"seed": int, "score": float,
@@ -327,17 +441,27 @@ def evaluate(
 
     from tqdm.auto import tqdm
 
-    results: dict[int, dict] = {}
+    results: dict[int, dict] = {s: done[s] for s in seeds if done and s in done}
+    todo = [s for s in seeds if s not in results]
+    filmed = set(seeds[:num_videos])
     was_training = getattr(policy, "training", None)
     if hasattr(policy, "eval"):
         policy.eval()
-    bar = tqdm(total=len(seeds), desc=desc or f"eval {setup}", disable=not progress, leave=False, dynamic_ncols=True)
+    bar = tqdm(total=len(seeds), initial=len(results), desc=desc or f"eval {setup}", disable=not progress, leave=False,
+               dynamic_ncols=True)
+
+    def finished(res: dict) -> None:
+        results[res["seed"]] = res
+        if on_result is not None:
+            on_result(res)
+
     try:
-        for start in range(0, len(seeds), chunk_size):
-            chunk = seeds[start : start + chunk_size]
-            render = [start + i < num_videos for i in range(len(chunk))]
-            for res in _run_chunk(policy, task, setup, chunk, render, num_workers, video_dir, sample_seed, bar, paired_noise):
-                results[res["seed"]] = res
+        with _Interrupts() as interrupts:
+            for start in range(0, len(todo), chunk_size):
+                chunk = todo[start : start + chunk_size]
+                render = [s in filmed for s in chunk]
+                _run_chunk(policy, task, setup, chunk, render, num_workers, video_dir, sample_seed, bar, paired_noise,
+                           finished, interrupts)
     finally:
         bar.close()
         if was_training and hasattr(policy, "train"):
@@ -367,8 +491,11 @@ def _run_chunk(
     video_dir: Path | None,
     sample_seed: int,
     bar: Any,
-    paired_noise: bool = True,
-) -> list[dict]:
+    paired_noise: bool,
+    finished: Callable[[dict], None],
+    interrupts: _Interrupts,
+) -> None:
+    """Play one chunk of episodes; ``finished(result)`` is called as each one ends."""
     cfg = policy.config
     ho, hp, ha, num_points = int(cfg.obs_horizon), int(cfg.pred_horizon), int(cfg.action_horizon), int(cfg.num_points)
     n = len(seeds)
@@ -377,7 +504,8 @@ def _run_chunk(
     workers = math.ceil(n / k)  # no empty group
     fns = [
         partial(
-            _EnvGroup,
+            _worker_group,
+            os.getpid(),
             task.make_env,
             setup,
             seeds[g * k : (g + 1) * k],
@@ -396,8 +524,11 @@ def _run_chunk(
         # Spawned, not forked: a forked worker inherits the state of libraries that run threads of
         # their own but not the threads (Mesa's software rasteriser, behind MuJoCo's EGL/OSMesa
         # rendering, then waits forever on its first frame; OpenMP can do the same).
-        vec = gym.vector.AsyncVectorEnv(fns, shared_memory=True, autoreset_mode=mode, context="spawn")
+        vec = _start_workers(fns, mode, interrupts)
+    stopped = False
     try:
+        if interrupts.signum is not None:  # arrived while the workers were being started
+            raise EvaluationInterrupted(interrupts.signum)
         # slot s = g * k + j  <->  episode index s (slots >= n are padding)
         obs, info = vec.reset()
         flat = lambda a: np.asarray(a).reshape(workers * k, *np.asarray(a).shape[2:])  # noqa: E731
@@ -416,7 +547,6 @@ def _run_chunk(
         act_dim = vec.single_action_space.shape[-1]
         actions = np.zeros((workers * k, act_dim), dtype=np.float64)  # rows of finished/padding slots are ignored
         reported: set[int] = set()
-        results: list[dict] = []
 
         def collect(info: dict[str, Any]) -> None:
             d = flat(info["done"])
@@ -427,7 +557,7 @@ def _run_chunk(
                     res = {"seed": seeds[i], "score": float(score[i]), "success": bool(success[i]), "steps": int(steps[i])}
                     if video[i]:
                         res["video"] = str(video[i])
-                    results.append(res)
+                    finished(res)
                     bar.update(1)
             bar.set_postfix(steps=int(steps[:n].max()), refresh=False)
 
@@ -474,6 +604,47 @@ def _run_chunk(
                 collect(info)
                 if done[active].all():
                     break
-        return results
+    except BaseException:
+        stopped = True
+        interrupts.stopping()
+        if interrupts.signum is not None:  # a worker that a signal ended fails its call first, at times
+            raise EvaluationInterrupted(interrupts.signum) from None
+        raise
     finally:
+        _close(vec, terminate=stopped)
+
+
+def _start_workers(fns: list[Callable[[], gym.Env]], mode: Any, interrupts: _Interrupts) -> gym.vector.AsyncVectorEnv:
+    """An :class:`~gymnasium.vector.AsyncVectorEnv` of spawned workers that handle signals as the
+    module docstring says; if starting it fails, the workers already started are stopped."""
+    import multiprocessing
+
+    before = set(multiprocessing.active_children())
+    try:
+        with interrupts.deferred(), _signals_blocked():
+            return gym.vector.AsyncVectorEnv(fns, shared_memory=True, autoreset_mode=mode, context="spawn")
+    except BaseException:
+        interrupts.stopping()
+        for process in set(multiprocessing.active_children()) - before:
+            process.terminate()
+            process.join()
+        if interrupts.signum is not None:  # a worker that a signal ended broke the start-up
+            raise EvaluationInterrupted(interrupts.signum) from None
+        raise
+
+
+def _close(vec: gym.vector.VectorEnv, terminate: bool) -> None:
+    """Close a vector env; after an error or a signal, stop its workers without waiting on them
+    (and without gymnasium's warnings about the call they were in)."""
+    if not terminate:
         vec.close()
+        return
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            vec.close(terminate=True)
+        except Exception:  # noqa: BLE001  (a worker already gone: its pipe is broken)
+            for process in getattr(vec, "processes", []):
+                if process.is_alive():
+                    process.terminate()
+                process.join()
