@@ -1,5 +1,6 @@
 """The README's first commands are what CI runs, so a clean clone proves the README is enough."""
 
+import json
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -48,6 +49,29 @@ def test_readme_python_examples_run(tmp_path, monkeypatch):
         store.append_episode(rng.normal(size=(length, task.num_points, 3)), rng.normal(size=(length, task.state_layout.size)),
                              rng.normal(size=(length, task.action_layout.size)))
     store.close()
-    assert "steps=2000, batch_size=64" in training
-    exec(compile(training.replace("steps=2000, batch_size=64", "steps=2, batch_size=4"), "README-training", "exec"), {})
-    assert (tmp_path / "runs" / "my_run" / "metrics.jsonl").is_file()
+    assert "steps=2000)" in training and "lr" not in training  # the task's recommended settings, as `equibot train`
+    exec(compile(training.replace("steps=2000)", "steps=2, batch_size=4)"), "README-training", "exec"), {})
+    run = tmp_path / "runs" / "my_run"
+    assert (run / "metrics.jsonl").is_file()
+    assert json.loads((run / "train_config.json").read_text())["lr"] == task.train_overrides["lr"]
+    from equibot.cli import main
+
+    main(["eval", "--run", str(run), "--setups", "original", "--episodes", "1", "--workers", "1", "--videos", "0",
+          "--max-steps", "8"])  # the run is one `equibot eval` accepts
+    assert (run / "eval" / "original.json").is_file()
+
+
+def test_version_and_train_help_state_what_a_new_user_needs(capsys):
+    import pytest
+
+    from equibot import __version__
+    from equibot.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0 and capsys.readouterr().out.strip() == f"equibot {__version__}"
+    with pytest.raises(SystemExit):
+        main(["train", "--help"])
+    text = capsys.readouterr().out
+    for needle in ("Defaults: 1000 steps", "experiments/pusht/README.md", "--steps 30000", "--threads"):
+        assert needle in text, needle

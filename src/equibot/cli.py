@@ -30,6 +30,22 @@ INTERRUPT_HINTS = {
 }
 
 
+TRAIN_DEFAULTS = """\
+Train a policy (the task x method preset) into a run directory.
+
+Defaults: 1000 steps (a first look, far from what the committed results used), the task preset's
+batch size and peak learning rate (pusht: batch 64, lr 1e-3; can, square: 32, 1e-4; fold, cover,
+close: 16, 1e-4), 200 warm-up steps of a cosine schedule, five checkpoints, all demos, seed 0.
+The committed results used (each experiment's README has the full commands):
+  pusht         200 demos, --steps 30000 (lr 1e-3)                  experiments/pusht/README.md
+  can, square   --num-demos 25/50/100, --steps 20000 --batch-size 16 --lr 1e-3
+                                                                    experiments/robomimic/README.md
+  fold, cover, close  10 demos, --steps 300 --lr 1e-3 (CPU-sized)   experiments/mobile/README.md
+One seed fixes everything: the same command gives bit-identical checkpoints on the same machine.
+Threads: run one process per core, e.g. two runs side by side on 2 cores with --threads 1 each
+(oversubscribed cores slow training many times over)."""
+
+
 # ------------------------------------------------------------------------------------- demos
 def _demo_worker(args: tuple[str, int]) -> dict:
     from .tasks import get_task
@@ -316,6 +332,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = argparse.ArgumentParser(prog="equibot", description="SIM(3)-equivariant diffusion policies: demos, training, evaluation.",
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    from . import __version__
+
+    p.add_argument("--version", action="version", version=f"equibot {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
 
     q = sub.add_parser("quickstart", help="Push T end to end in about 15 minutes on 2 CPU cores")
@@ -335,7 +354,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--max-attempts", type=int, default=None, help="give up after this many episodes (default 3·num+10)")
     d.set_defaults(func=cmd_demos)
 
-    t = sub.add_parser("train", help="train a policy (task x method preset) into a run directory")
+    t = sub.add_parser("train", help="train a policy (task x method preset) into a run directory",
+                       formatter_class=argparse.RawDescriptionHelpFormatter, description=TRAIN_DEFAULTS)
     t.add_argument("--task", required=True, choices=task_names())
     t.add_argument("--method", required=True, choices=sorted(METHODS), help="equibot, dp or dp_aug")
     t.add_argument("--data", required=True, help="episode store made by `equibot demos`")
@@ -343,7 +363,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--seed", type=int, default=None,
                    help="fixes initial weights, batches, noise, point subsampling and augmentation (default 0; with "
                         "--resume, the run's)")
-    t.add_argument("--steps", type=int, default=None, help="training steps (default: the task preset's)")
+    t.add_argument("--steps", type=int, default=None, help="training steps (default 1000; see above)")
     t.add_argument("--batch-size", type=int, default=None, help="global batch (default: the task preset's)")
     t.add_argument("--lr", type=float, default=None, help="peak learning rate (default: the task preset's)")
     t.add_argument("--num-demos", type=int, default=None, help="train on the first K demonstrations only (default: all)")
