@@ -187,3 +187,18 @@ def test_retain_freed_memory_applies_on_glibc_and_can_be_turned_off(monkeypatch)
             assert retain_freed_memory() is True
     monkeypatch.setenv("EQUIBOT_MALLOC", "default")
     assert retain_freed_memory() is False
+
+
+def test_a_resumed_run_logs_each_step_once(store, tmp_path):
+    """A run killed after its last saved state logged steps that the resumed run trains again."""
+    run = tmp_path / "r"
+    full = _trainer(store, tmp_path / "full").train()
+    first = _trainer(store, run)
+    first.train(stop_after=2)  # training state at step 2 ...
+    with open(run / "metrics.jsonl", "a") as f:  # ... then steps 3-4 logged, and the process killed
+        f.write(json.dumps({"step": 3, "loss": 9.0}) + "\n" + json.dumps({"step": 4, "loss": 9.0}) + "\n")
+    _trainer(store, run, resume=True).train()
+    steps = [json.loads(line)["step"] for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert steps == list(range(1, 7))
+    losses = [json.loads(line)["loss"] for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert losses == full["losses"]
