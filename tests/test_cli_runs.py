@@ -203,3 +203,12 @@ def test_an_interrupted_eval_keeps_its_finished_episodes_and_prints_one_line(dem
         assert [e["checkpoint"] for e in record["episodes"]] == ["step_0000002"] * 2 + ["step_0000003"] * 2
         assert record["episodes"][:2] == [{**e, "checkpoint": "step_0000002"} for e in kept["step_0000002"].values()]
         assert not partial.exists()
+
+
+@pytest.mark.parametrize("flag, value, message", [("--steps", "0", "steps must be positive, got 0"),
+                                                  ("--batch-size", "0", "batch_size must be positive, got 0"),
+                                                  ("--lr", "-1", "lr must be a positive learning rate, got -1.0")])
+def test_bad_training_settings_are_named_and_leave_no_run_behind(demos, tmp_path, capsys, flag, value, message):
+    run = tmp_path / "r"
+    err = _error(capsys, ["train", "--task", "pusht", "--method", "dp", "--data", str(demos), "--run", str(run), flag, value])
+    assert message in err and not run.exists()  # so the corrected command needs no --overwrite

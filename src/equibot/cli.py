@@ -175,9 +175,10 @@ def train_run(task_name: str, method_name: str, data: Path, run_dir: Path, seed:
         check_resume(run_dir, json.loads(json.dumps(meta, default=list)))
     store = EpisodeStore.open(data)
     if num_demos is not None and not 1 <= num_demos <= store.num_episodes:
+        more = f", or add more with `equibot demos --task {task_name} --num {num_demos} --out {data}`" if num_demos > 0 else ""
         raise ValueError(
             f"--num-demos {num_demos}, but the store {data} holds {store.num_episodes} demonstrations; ask for 1 to "
-            f"{store.num_episodes}, or add more with `equibot demos --task {task_name} --num {max(num_demos, 1)} --out {data}`"
+            f"{store.num_episodes}{more}"
         )
     episodes = list(range(num_demos)) if num_demos else None
     dataset = WindowDataset(store, cfg.obs_horizon, cfg.pred_horizon, num_points=cfg.num_points,
@@ -205,10 +206,10 @@ def train_run(task_name: str, method_name: str, data: Path, run_dir: Path, seed:
             extended_from = int(plan.train["steps"])
     if overwrite:
         clear_for_overwrite(run_dir)
+    trainer = Trainer(policy, dataset, tc, run_dir, resume=resume, progress=progress)  # checks before any file is written
     run_dir.mkdir(parents=True, exist_ok=True)
     if plan is None:
         atomic_write_bytes(run_dir / "run.json", json.dumps(meta, indent=2, default=list).encode())
-    trainer = Trainer(policy, dataset, tc, run_dir, resume=resume, progress=progress)
     t0 = time.perf_counter()
     out = trainer.train(stop_after=stop_after)
     out["seconds"] = time.perf_counter() - t0

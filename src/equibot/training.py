@@ -97,8 +97,13 @@ class TrainConfig:
     wandb_project: str | None = None
 
     def __post_init__(self) -> None:
-        if self.steps < 1 or self.batch_size < 1:
-            raise ValueError("steps and batch_size must be positive")
+        for name in ("steps", "batch_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)} (equibot train --{name.replace('_', '-')})")
+        if not self.lr > 0 or not math.isfinite(self.lr):
+            raise ValueError(f"lr must be a positive learning rate, got {self.lr} (equibot train --lr)")
+        if self.weight_decay < 0 or self.warmup_steps < 0:
+            raise ValueError(f"weight_decay and warmup_steps must be >= 0, got {self.weight_decay} and {self.warmup_steps}")
         for name in ("log_every", "save_every", "state_every"):
             value = getattr(self, name)
             if value is not None and value < 1:
