@@ -639,12 +639,18 @@ def _close(vec: gym.vector.VectorEnv, terminate: bool) -> None:
     if not terminate:
         vec.close()
         return
+    processes = list(getattr(vec, "processes", []))  # none for a SyncVectorEnv
+    for process in processes:
+        if process.is_alive():
+            process.terminate()
+    for process in processes:
+        process.join(timeout=10)
+        if process.is_alive():  # stuck outside Python, where SIGTERM's handler cannot run
+            process.kill()
+            process.join()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         try:
             vec.close(terminate=True)
         except Exception:  # noqa: BLE001  (a worker already gone: its pipe is broken)
-            for process in getattr(vec, "processes", []):
-                if process.is_alive():
-                    process.terminate()
-                process.join()
+            vec.closed = True  # nothing left to close; keeps its __del__ from trying again
