@@ -212,3 +212,13 @@ def test_bad_training_settings_are_named_and_leave_no_run_behind(demos, tmp_path
     run = tmp_path / "r"
     err = _error(capsys, ["train", "--task", "pusht", "--method", "dp", "--data", str(demos), "--run", str(run), flag, value])
     assert message in err and not run.exists()  # so the corrected command needs no --overwrite
+
+
+def test_resume_on_other_data_is_refused(demos, tmp_path, capsys):
+    import shutil
+
+    run, other = tmp_path / "r", tmp_path / "other.zarr"
+    _train(demos, run, method="dp")
+    shutil.copytree(demos, other)
+    err = _error(capsys, ["train", "--task", "pusht", "--method", "dp", "--data", str(other), "--run", str(run), "--resume"])
+    assert f"it was trained on --data {demos}, not {other}" in err

@@ -132,7 +132,8 @@ def check_resume(run_dir: Path, run_meta: dict[str, Any] | None = None) -> Resum
                 f"cannot resume {run_dir}: it is a run with {flag} {saved[key]}, not {run_meta.get(key)}; resume it with "
                 f"{flag} {saved[key]}, or start the new run in another --run directory"
             )
-    if "data" in saved and Path(saved["data"]).resolve() != Path(run_meta["data"]).resolve():
+    # A relative path is compared from here; one that does not exist from here was given elsewhere.
+    if "data" in saved and Path(saved["data"]).exists() and Path(saved["data"]).resolve() != Path(run_meta["data"]).resolve():
         raise RunDirError(
             f"cannot resume {run_dir}: it was trained on --data {saved['data']}, not {run_meta['data']}; resume it with "
             f"--data {saved['data']}, or start the new run in another --run directory"
