@@ -80,12 +80,13 @@ def tensor_digest(tensors: dict[str, torch.Tensor]) -> str:
     return h.hexdigest()
 
 
-def atomic_save_safetensors(tensors: dict[str, torch.Tensor], path: str | os.PathLike, metadata: dict[str, str] | None = None) -> None:
-    """Write ``tensors`` to a safetensors file atomically, with their :func:`tensor_digest` in the metadata."""
+def atomic_save_safetensors(tensors: dict[str, torch.Tensor], path: str | os.PathLike) -> None:
+    """Write ``tensors`` to a safetensors file atomically, with their :func:`tensor_digest` as its
+    only metadata entry (safetensors writes several entries in an arbitrary order, so equal
+    tensors would not always give equal files)."""
     tensors = {k: v.detach().contiguous().cpu() for k, v in tensors.items()}
-    metadata = {**(metadata or {}), DIGEST_KEY: tensor_digest(tensors)}
     with atomic_target(path) as tmp:
-        save_file(tensors, tmp, metadata=metadata)
+        save_file(tensors, tmp, metadata={DIGEST_KEY: tensor_digest(tensors)})
 
 
 def load_safetensors(path: Path, what: str = "weights") -> dict[str, torch.Tensor]:

@@ -248,7 +248,7 @@ class DiffusionPolicyBase(nn.Module):
         """Write ``config.json`` and ``model.safetensors`` into ``directory`` (each atomically)."""
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
-        atomic_save_safetensors(self.state_dict(), directory / WEIGHTS_NAME, metadata={"format": CHECKPOINT_FORMAT})
+        atomic_save_safetensors(self.state_dict(), directory / WEIGHTS_NAME)  # config.json names the format
         meta = {
             "format": CHECKPOINT_FORMAT,
             "format_version": CHECKPOINT_VERSION,
