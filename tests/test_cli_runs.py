@@ -193,7 +193,7 @@ def test_an_interrupted_eval_keeps_its_finished_episodes_and_prints_one_line(dem
     lines = [line for line in err.replace("\r", "\n").splitlines() if line.strip() and "it/s" not in line and "s/it" not in line
              and "%|" not in line]
     assert proc.returncode == 128 + sig, err
-    assert lines == [f"equibot eval: interrupted by {signame}. Every finished episode is kept under <run>/eval/; "
+    assert lines == [f"equibot eval: interrupted by {signame}. Every finished episode is kept under {run / 'eval'}; "
                      "the same command continues from them."], err
     kept = json.loads(partial.read_text())["episodes"]
     assert len(kept["step_0000002"]) == 2  # the first checkpoint evaluated (names are zero-padded steps)

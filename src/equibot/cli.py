@@ -26,7 +26,7 @@ SETUP_CHOICES = ["original", "R", "S", "S_uniform", "P", "RSP", "RSP_uniform"]
 INTERRUPT_HINTS = {
     "demos": "Every finished episode is in the store; the same command continues from there.",
     "train": "The last saved training state is kept; the same command with --resume continues from it.",
-    "eval": "Every finished episode is kept under <run>/eval/; the same command continues from them.",
+    "eval": "Every finished episode is kept in the run's eval/ directory; the same command continues from them.",
 }
 
 
@@ -263,8 +263,12 @@ def cmd_eval(a: argparse.Namespace) -> None:
         task = get_task(json.loads(meta_path.read_text())["task"])
         if a.max_steps:
             task = dataclasses.replace(task, max_episode_steps=a.max_steps)
-        res = evaluate_run(Path(run), task, a.setups, a.episodes, a.checkpoints, num_workers=a.workers, num_videos=a.videos,
-                           paired_noise=not a.independent_noise, step=a.step)
+        try:
+            res = evaluate_run(Path(run), task, a.setups, a.episodes, a.checkpoints, num_workers=a.workers,
+                               num_videos=a.videos, paired_noise=not a.independent_noise, step=a.step)
+        except KeyboardInterrupt as e:
+            e.hint = f"Every finished episode is kept under {Path(run) / 'eval'}; the same command continues from them."
+            raise
         for setup, eps in res.items():
             s = summarize(eps)
             print(f"{run} {setup}: score {s['mean']:.3f} ± {s['std']:.3f}, success {s['success_rate']:.2f} (n={s['n']})")
@@ -436,7 +440,7 @@ def main(argv: list[str] | None = None) -> None:
             raise
         signum = getattr(e, "signum", signal.SIGINT)
         print(f"equibot {args.command}: interrupted by {signal.Signals(signum).name}. "
-              f"{INTERRUPT_HINTS.get(args.command, '')}".rstrip(), file=sys.stderr)
+              f"{getattr(e, 'hint', INTERRUPT_HINTS.get(args.command, ''))}".rstrip(), file=sys.stderr)
         sys.exit(128 + signum)
 
 
