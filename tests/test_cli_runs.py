@@ -52,10 +52,13 @@ def _digest(run: Path) -> dict[str, str]:
 
 def test_the_same_command_twice_gives_bit_identical_checkpoints(demos, tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    for name in ("a", "b"):
-        subprocess.run([sys.executable, "-m", "equibot.cli", "train", "--task", "pusht", "--method", "dp_aug",
-                        "--data", str(demos), "--run", str(tmp_path / name), "--seed", "3", *TINY],
-                       check=True, env=env, capture_output=True)
+    procs = [subprocess.Popen([sys.executable, "-m", "equibot.cli", "train", "--task", "pusht", "--method", "dp_aug",
+                               "--data", str(demos), "--run", str(tmp_path / name), "--seed", "3", *TINY],
+                              env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+             for name in ("a", "b")]  # side by side: two separate processes, as two runs of the command
+    for proc in procs:
+        _, err = proc.communicate(timeout=300)
+        assert proc.returncode == 0, err.decode()
     a, b = _digest(tmp_path / "a"), _digest(tmp_path / "b")
     assert a and a == b
 
