@@ -225,3 +225,14 @@ def test_resume_on_other_data_is_refused(demos, tmp_path, capsys):
     shutil.copytree(demos, other)
     err = _error(capsys, ["train", "--task", "pusht", "--method", "dp", "--data", str(other), "--run", str(run), "--resume"])
     assert f"it was trained on --data {demos}, not {other}" in err
+
+
+def test_eval_of_an_overwritten_checkpoint_is_one_line_naming_the_file(demos, tmp_path, capsys):
+    run = tmp_path / "r"
+    _train(demos, run, method="dp")
+    weights = run / "checkpoints" / "step_0000003" / "model.safetensors"
+    data = bytearray(weights.read_bytes())
+    data[-64:] = b"\xff" * 64  # the same size, NaN bit patterns in the last weight
+    weights.write_bytes(bytes(data))
+    err = _error(capsys, ["eval", "--run", str(run), "--setups", "original", "--episodes", "1", "--workers", "1"])
+    assert f"{weights} is corrupt" in err and "SHA-256" in err
