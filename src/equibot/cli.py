@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -28,7 +29,24 @@ SETUP_CHOICES = list(OOD_SETUPS)
 INTERRUPT_HINTS = {
     "demos": "Every finished episode is in the store; the same command continues from there.",
     "train": "The last saved training state is kept; the same command with --resume continues from it.",
+    "eval": "Every finished episode is kept in the run's eval/ directory; the same command continues from them.",
 }
+
+
+TRAIN_DEFAULTS = """\
+Train a policy (the task x method preset) into a run directory.
+
+Defaults: 1000 steps (a first look, far from what the committed results used), the task preset's
+batch size and peak learning rate (pusht: batch 64, lr 1e-3; can, square: 32, 1e-4; fold, cover,
+close: 16, 1e-4), 200 warm-up steps of a cosine schedule, five checkpoints, all demos, seed 0.
+The committed results used (each experiment's README has the full commands):
+  pusht         200 demos, --steps 30000 (lr 1e-3)                  experiments/pusht/README.md
+  can, square   --num-demos 25/50/100, --steps 20000 --batch-size 16 --lr 1e-3
+                                                                    experiments/robomimic/README.md
+  fold, cover, close  10 demos, --steps 300 --lr 1e-3 (CPU-sized)   experiments/mobile/README.md
+One seed fixes everything: the same command gives bit-identical checkpoints on the same machine.
+Threads: run one process per core, e.g. two runs side by side on 2 cores with --threads 1 each
+(oversubscribed cores slow training many times over)."""
 
 
 # ------------------------------------------------------------------------------------- demos
@@ -65,6 +83,7 @@ def generate_demos(task_name: str, num: int, out: Path, workers: int = 2, seed_s
         if "episode_seed" not in store.extra_keys:
             store.close()
             raise ValueError(f"{out} was not written by `equibot demos` (it records no episode seeds); choose another --out")
+        store.verify()  # a damaged chunk is reported by name now, not as a codec error mid-append
         done = store.num_episodes
         seeds_done = store.load(["episode_seed"])["episode_seed"] if done else np.zeros(0, dtype=np.int64)
         next_seed = int(seeds_done.max()) + 1 if len(seeds_done) else seed_start
@@ -112,28 +131,67 @@ def cmd_demos(a: argparse.Namespace) -> None:
 
 
 # ------------------------------------------------------------------------------------- train
-def train_run(task_name: str, method_name: str, data: Path, run_dir: Path, seed: int = 0, steps: int | None = None,
+def train_run(task_name: str, method_name: str, data: Path, run_dir: Path, seed: int | None = None, steps: int | None = None,
               num_demos: int | None = None, batch_size: int | None = None, resume: bool = False, lr: float | None = None,
               policy_overrides: dict | None = None, progress: bool = True, stop_after: int | None = None,
-              compile: bool = False, state_every: int | None = None) -> dict:
-    """Train one task x method run into ``run_dir`` (see :mod:`equibot.training` for its layout)."""
+              compile: bool = False, state_every: int | None = None, overwrite: bool = False) -> dict:
+    """Train one task x method run into ``run_dir`` (see :mod:`equibot.training` for its layout).
+
+    A new run needs an empty or absent ``run_dir``; ``resume`` continues the run there (settings
+    left None are taken from it; a finished run returns at once with ``"finished": True``);
+    ``overwrite`` first deletes the run there (see :mod:`equibot.rundir`). ``seed`` (default 0)
+    fixes everything: initial weights, batches, noise, point subsampling and augmentation.
+    Returns the trainer's result (:meth:`Trainer.train`) plus ``"seconds"``, ``"finished"``
+    (nothing was left to train) and ``"extended_from"`` (the finished run's steps when a resume
+    trains it further, else None).
+    """
     from .data.augment import AugmentationConfig, AugmentedWindows
+    from .data.store import EpisodeStore
     from .data.windows import WindowDataset
     from .io import atomic_write_bytes
+    from .rundir import check_new_run, check_resume, check_resume_settings, clear_for_overwrite
     from .tasks import build_policy, get_method, get_task
-    from .training import TrainConfig, Trainer
+    from .training import TrainConfig, Trainer, seed_everything
 
+    if resume and overwrite:
+        raise ValueError("--resume and --overwrite contradict each other: continue the run, or replace it")
+    run_dir = Path(run_dir)
     task, method = get_task(task_name), get_method(method_name)
+    plan = None
+    if resume:
+        # Settings left out are the run's own, so the same command with --resume continues exactly.
+        plan = check_resume(run_dir)
+        seed = plan.run.get("seed", 0) if seed is None else seed
+        num_demos = plan.run.get("num_demos") if num_demos is None else num_demos
+        steps = plan.train.get("steps") if steps is None else steps
+        batch_size = plan.train.get("batch_size") if batch_size is None else batch_size
+        lr = plan.train.get("lr") if lr is None else lr
+    elif not overwrite:
+        check_new_run(run_dir)
+    seed = 0 if seed is None else seed
+    seed_everything(seed)  # before the policy exists: its initial weights come from this seed too
     policy = build_policy(task, method, **(policy_overrides or {}))
     cfg = policy.config
+    meta = {"task": task_name, "method": method_name, "data": str(data), "num_demos": num_demos, "seed": seed,
+            "augmentation": None, "policy_config": cfg.to_dict()}
+    if plan is not None:
+        check_resume(run_dir, json.loads(json.dumps(meta, default=list)))
+    store = EpisodeStore.open(data)
+    if num_demos is not None and not 1 <= num_demos <= store.num_episodes:
+        more = f", or add more with `equibot demos --task {task_name} --num {num_demos} --out {data}`" if num_demos > 0 else ""
+        raise ValueError(
+            f"--num-demos {num_demos}, but the store {data} holds {store.num_episodes} demonstrations; ask for 1 to "
+            f"{store.num_episodes}{more}"
+        )
     episodes = list(range(num_demos)) if num_demos else None
-    dataset = WindowDataset(data, cfg.obs_horizon, cfg.pred_horizon, num_points=cfg.num_points,
+    dataset = WindowDataset(store, cfg.obs_horizon, cfg.pred_horizon, num_points=cfg.num_points,
                             action_padding=task.action_padding, episodes=episodes, seed=seed)
     dataset.expect_layouts(task.state_layout, task.action_layout)
     aug = None
     if method.augment:
         aug = AugmentationConfig.for_workspace(task.workspace_center, task.workspace_size)
         dataset = AugmentedWindows(dataset, aug, seed=seed)
+        meta["augmentation"] = aug.__dict__
     train_kw = dict(task.train_overrides)
     train_kw.update({k: v for k, v in dict(steps=steps, batch_size=batch_size, lr=lr).items() if v is not None})
     train_kw["seed"] = seed
@@ -141,15 +199,25 @@ def train_run(task_name: str, method_name: str, data: Path, run_dir: Path, seed:
     train_kw["save_every"] = max(1, train_kw.get("steps", 1000) // 5)
     train_kw["state_every"] = state_every
     tc = TrainConfig(**train_kw)
-    run_dir = Path(run_dir)
+    extended_from = None
+    if plan is not None:
+        check_resume_settings(run_dir, plan, tc.to_dict())
+        if plan.finished:
+            if tc.steps <= plan.step:
+                return {"step": plan.step, "losses": [], "last": {}, "stopped_by": None, "seconds": 0.0,
+                        "finished": True, "extended_from": None}
+            extended_from = int(plan.train["steps"])
+    if overwrite:
+        clear_for_overwrite(run_dir)
+    trainer = Trainer(policy, dataset, tc, run_dir, resume=resume, progress=progress)  # checks before any file is written
     run_dir.mkdir(parents=True, exist_ok=True)
-    meta = {"task": task_name, "method": method_name, "data": str(data), "num_demos": num_demos, "seed": seed,
-            "augmentation": None if aug is None else aug.__dict__, "policy_config": cfg.to_dict()}
-    atomic_write_bytes(run_dir / "run.json", json.dumps(meta, indent=2, default=list).encode())
-    trainer = Trainer(policy, dataset, tc, run_dir, resume=resume, progress=progress)
+    if plan is None:
+        atomic_write_bytes(run_dir / "run.json", json.dumps(meta, indent=2, default=list).encode())
     t0 = time.perf_counter()
     out = trainer.train(stop_after=stop_after)
     out["seconds"] = time.perf_counter() - t0
+    out["finished"] = False
+    out["extended_from"] = extended_from
     return out
 
 
@@ -157,16 +225,32 @@ def cmd_train(a: argparse.Namespace) -> None:
     from .runtime import retain_freed_memory
 
     retain_freed_memory()  # reuse freed activations instead of page-faulting fresh memory every step
+    _set_threads(a.threads)
     out = train_run(a.task, a.method, Path(a.data), Path(a.run), a.seed, a.steps, a.num_demos, a.batch_size, a.resume, a.lr,
-                    compile=a.compile, state_every=a.state_every)
+                    compile=a.compile, state_every=a.state_every, overwrite=a.overwrite)
+    if out["finished"]:
+        print(f"{a.run}: already finished (trained to step {out['step']}); nothing to do. To train it further, add "
+              f"--steps N with N > {out['step']} to this command: it continues from step {out['step']} with the "
+              "learning-rate schedule recomputed for N steps")
+        return
+    if out["extended_from"]:
+        print(f"{a.run}: extended the finished {out['extended_from']}-step run (its learning-rate schedule was recomputed "
+              f"for {out['step']} steps)", file=sys.stderr)
     if out["stopped_by"]:
         print(f"{a.run}: stopped by {out['stopped_by']} at step {out['step']}; its training state is saved, "
               "continue with the same command and --resume", file=sys.stderr)
         sys.exit(130 if out["stopped_by"] == "SIGINT" else 143)
-    if not out["losses"]:  # resumed at its last step: nothing was trained
-        print(f"{a.run}: already trained to step {out['step']}; nothing to do")
-        return
     print(f"{a.run}: trained to step {out['step']} (last loss {out['last']['loss']:.4f}, {out['seconds']:.0f} s)")
+
+
+def _set_threads(threads: int | None) -> None:
+    """Use ``threads`` torch threads (None: torch's default, every core)."""
+    if threads is not None:
+        if threads < 1:
+            raise ValueError(f"--threads {threads}: give a positive number of threads (one per core the process may use)")
+        import torch
+
+        torch.set_num_threads(threads)
 
 
 # ------------------------------------------------------------------------------------- eval / report
@@ -177,6 +261,7 @@ def cmd_eval(a: argparse.Namespace) -> None:
 
     import dataclasses
 
+    _set_threads(a.threads)
     for run in a.run:
         meta_path = Path(run) / "run.json"
         if not meta_path.is_file():
@@ -184,8 +269,12 @@ def cmd_eval(a: argparse.Namespace) -> None:
         task = get_task(json.loads(meta_path.read_text())["task"])
         if a.max_steps:
             task = dataclasses.replace(task, max_episode_steps=a.max_steps)
-        res = evaluate_run(Path(run), task, a.setups, a.episodes, a.checkpoints, num_workers=a.workers, num_videos=a.videos,
-                           paired_noise=not a.independent_noise, step=a.step)
+        try:
+            res = evaluate_run(Path(run), task, a.setups, a.episodes, a.checkpoints, num_workers=a.workers,
+                               num_videos=a.videos, paired_noise=not a.independent_noise, step=a.step)
+        except KeyboardInterrupt as e:
+            e.hint = f"Every finished episode is kept under {Path(run) / 'eval'}; the same command continues from them."
+            raise
         for setup, eps in res.items():
             s = summarize(eps)
             print(f"{run} {setup}: score {s['mean']:.3f} ± {s['std']:.3f}, success {s['success_rate']:.2f} (n={s['n']})")
@@ -231,7 +320,7 @@ def cmd_quickstart(a: argparse.Namespace) -> None:
     runs = {}
     for method in ("equibot", "dp"):
         run = out / f"{method}_s0"
-        train_run("pusht", method, data, run, seed=0, steps=a.steps, resume=True)
+        train_run("pusht", method, data, run, seed=0, steps=a.steps, resume=(run / "run.json").is_file())
         evaluate_run(run, task, ["original", "RSP"], a.episodes, 1, num_workers=a.workers, num_videos=1)
         runs[method] = [run]
     md = write_results(aggregate(runs, ["original", "RSP"]), out / "report", title="Push T quickstart (CPU)")
@@ -369,6 +458,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = argparse.ArgumentParser(prog="equibot", description="SIM(3)-equivariant diffusion policies: demos, training, evaluation.",
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    from . import __version__
+
+    p.add_argument("--version", action="version", version=f"equibot {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
 
     q = sub.add_parser("quickstart", help="Push T end to end on a CPU: demos, training, OOD evaluation, table and figure")
@@ -388,17 +480,29 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--max-attempts", type=int, default=None, help="give up after this many episodes (default 3·num+10)")
     d.set_defaults(func=cmd_demos)
 
-    t = sub.add_parser("train", help="train a policy (task x method preset) into a run directory")
+    t = sub.add_parser("train", help="train a policy (task x method preset) into a run directory",
+                       formatter_class=argparse.RawDescriptionHelpFormatter, description=TRAIN_DEFAULTS)
     t.add_argument("--task", required=True, choices=task_names())
     t.add_argument("--method", required=True, choices=sorted(METHODS), help="equibot, dp or dp_aug")
     t.add_argument("--data", required=True, help="episode store made by `equibot demos`")
     t.add_argument("--run", required=True, help="run directory (config, metrics.jsonl, checkpoints)")
-    t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--steps", type=int, default=None, help="training steps (default: the task preset's)")
-    t.add_argument("--batch-size", type=int, default=None)
+    t.add_argument("--seed", type=int, default=None,
+                   help="fixes initial weights, batches, noise, point subsampling and augmentation (default 0; with "
+                        "--resume, the run's)")
+    t.add_argument("--steps", type=int, default=None, help="training steps (default 1000; see above)")
+    t.add_argument("--batch-size", type=int, default=None, help="global batch (default: the task preset's)")
     t.add_argument("--lr", type=float, default=None, help="peak learning rate (default: the task preset's)")
-    t.add_argument("--num-demos", type=int, default=None, help="train on the first K demonstrations only")
-    t.add_argument("--resume", action="store_true", help="continue from the run directory's latest training state")
+    t.add_argument("--num-demos", type=int, default=None, help="train on the first K demonstrations only (default: all)")
+    runs = t.add_mutually_exclusive_group()
+    runs.add_argument("--resume", action="store_true",
+                      help="continue the run in --run exactly (settings left out are the run's); refused if it holds "
+                           "no run or a run of another task, method, data or policy")
+    runs.add_argument("--overwrite", action="store_true",
+                      help="delete the run in --run first (checkpoints, metrics, eval/ results); without --resume "
+                           "or --overwrite a non-empty --run is refused")
+    t.add_argument("--threads", type=int, default=None, metavar="N",
+                   help="torch threads (default: one per core). Give each process its own cores: N processes "
+                        "side by side on C cores want --threads C/N each")
     t.add_argument("--state-every", type=int, default=None, metavar="N",
                    help="also save the training state (for --resume) every N steps; default: with each of the "
                         "5 checkpoints. Ctrl-C or SIGTERM always saves it before stopping")
@@ -415,7 +519,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--step", type=int, default=None, metavar="N",
                    help="evaluate only the checkpoint of training step N, into <run>/eval/step_<N>/ (an intermediate "
                         "look, e.g. a learning curve; the run's own eval/ files are left as they are)")
-    e.add_argument("--workers", type=int, default=2)
+    e.add_argument("--workers", type=int, default=2, help="environment worker processes (default 2; one per core)")
+    e.add_argument("--threads", type=int, default=None, metavar="N", help="torch threads of the policy (default: one per core)")
     e.add_argument("--videos", type=int, default=2, help="GIF rollouts to save per setup")
     e.add_argument("--max-steps", type=int, default=None, help="cap episodes at this many steps (smoke tests)")
     e.add_argument("--independent-noise", action="store_true",
@@ -503,12 +608,15 @@ def main(argv: list[str] | None = None) -> None:
             raise
         print(f"equibot {args.command}: error: {e}", file=sys.stderr)
         sys.exit(2)
-    except KeyboardInterrupt:
-        # `train` turns the first Ctrl-C into a clean stop itself; this is any other command, or a second Ctrl-C.
+    except KeyboardInterrupt as e:
+        # `train` turns the first Ctrl-C into a clean stop itself; this is any other command, a second
+        # Ctrl-C, or `eval` stopped by SIGINT / SIGTERM (EvaluationInterrupted carries the signal).
         if os.environ.get("EQUIBOT_DEBUG"):
             raise
-        print(f"equibot {args.command}: interrupted. {INTERRUPT_HINTS.get(args.command, '')}".rstrip(), file=sys.stderr)
-        sys.exit(130)
+        signum = getattr(e, "signum", signal.SIGINT)
+        print(f"equibot {args.command}: interrupted by {signal.Signals(signum).name}. "
+              f"{getattr(e, 'hint', INTERRUPT_HINTS.get(args.command, ''))}".rstrip(), file=sys.stderr)
+        sys.exit(128 + signum)
 
 
 if __name__ == "__main__":

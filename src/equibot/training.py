@@ -63,7 +63,10 @@ class TrainConfig:
         lr, weight_decay, warmup_steps: AdamW and the cosine schedule with linear warm-up.
         grad_clip_norm: max global gradient norm (None: no clipping).
         ema_power / ema_max_decay: EMA schedule (see the module docstring).
-        seed: seeds python, numpy, torch, batch sampling, noise and point subsampling.
+        seed: seeds python, numpy, torch, batch sampling, noise and point subsampling. The
+            policy's initial weights are drawn when it is built, before the trainer exists: call
+            :func:`seed_everything` with the same seed before building it (``equibot train`` does),
+            and the same seed gives bit-identical checkpoints on the same machine.
         log_every / save_every: steps between metric lines / checkpoints (the last step always saves).
         state_every: steps between saved training states, for resuming (None: with every
             checkpoint). Smaller than ``save_every`` on long runs that may be killed: a training
@@ -94,8 +97,13 @@ class TrainConfig:
     wandb_project: str | None = None
 
     def __post_init__(self) -> None:
-        if self.steps < 1 or self.batch_size < 1:
-            raise ValueError("steps and batch_size must be positive")
+        for name in ("steps", "batch_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)} (equibot train --{name.replace('_', '-')})")
+        if not self.lr > 0 or not math.isfinite(self.lr):
+            raise ValueError(f"lr must be a positive learning rate, got {self.lr} (equibot train --lr)")
+        if self.weight_decay < 0 or self.warmup_steps < 0:
+            raise ValueError(f"weight_decay and warmup_steps must be >= 0, got {self.weight_decay} and {self.warmup_steps}")
         for name in ("log_every", "save_every", "state_every"):
             value = getattr(self, name)
             if value is not None and value < 1:
@@ -143,6 +151,7 @@ def _adamw(params, lr: float, weight_decay: float) -> torch.optim.AdamW:
 
 
 def seed_everything(seed: int) -> None:
+    """Seed python's, numpy's and torch's global random generators (call it before building a policy)."""
     random.seed(seed)
     np.random.seed(seed % 2**32)
     torch.manual_seed(seed)
@@ -210,17 +219,15 @@ class Trainer:
         dataset: the training windows; its horizons must match the policy config.
         config: :class:`TrainConfig`.
         run_dir: where metrics and checkpoints go.
-        resume: continue from ``run_dir/training_state/latest`` if it exists.
+        resume: continue from ``run_dir/training_state/latest`` if it exists (from step 0 if not),
+            dropping metric lines of steps after it. Refusing to mix runs in one directory is the
+            caller's job (:mod:`equibot.rundir`; ``equibot train`` does it).
     """
 
     def __init__(self, policy: DiffusionPolicyBase, dataset, config: TrainConfig, run_dir: str | os.PathLike,
                  resume: bool = False, fit_normalization: bool = True, progress: bool = True):
         from accelerate import Accelerator, DistributedDataParallelKwargs
 
-        from .runtime import retain_freed_memory
-
-        # Reuse freed activations instead of page-faulting fresh memory every step (equibot.runtime).
-        retain_freed_memory()
         self.config, self.dataset, self.run_dir = config, dataset, Path(run_dir)
         pc = policy.config
         if dataset.obs_horizon != pc.obs_horizon or dataset.pred_horizon != pc.pred_horizon:
@@ -259,9 +266,28 @@ class Trainer:
         self.step = 0
         if resume:
             self._load_training_state()
+            if self.is_main:
+                self._drop_metrics_after(self.step)
         self.model = self.accelerator.prepare_model(self.policy)
         self.progress = progress and self.is_main
         self._wandb = None
+
+    def _drop_metrics_after(self, step: int) -> None:
+        """Keep only the metric lines of steps up to ``step``: a run killed after its last saved
+        state logged steps that the resumed run trains (and logs) again."""
+        path = self.run_dir / "metrics.jsonl"
+        if not path.is_file():
+            return
+        lines = path.read_text().splitlines(keepends=True)
+        kept = []
+        for line in lines:
+            try:
+                if int(json.loads(line)["step"]) <= step:
+                    kept.append(line)
+            except (ValueError, KeyError, TypeError):
+                pass  # a torn last line
+        if len(kept) != len(lines):
+            atomic_write_bytes(path, "".join(kept).encode())
 
     # ------------------------------------------------------------------ data
     def _global_batch(self, step: int) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:

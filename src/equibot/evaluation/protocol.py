@@ -16,8 +16,10 @@ with fixed episode seeds):
 
 Files: ``run_dir/eval/<setup>.json`` (written atomically) holds ``{"format": "equibot-eval",
 "version": 1, "task", "setup", "seeds", "checkpoints", "sample_seed", "noise" ("paired" or
-"independent", see :func:`~equibot.evaluation.rollout.evaluate`), "episodes": [{"seed",
-"score", "success", "steps", "checkpoint"}, ...]}``; GIFs of the first ``num_videos`` seeds of the
+"independent", see :func:`~equibot.evaluation.rollout.evaluate`), "checkpoint_sha256" ({name: SHA-256
+of its ``model.safetensors``}), "episodes": [{"seed", "score", "success", "steps", "checkpoint"},
+...]}``. :func:`aggregate` refuses a file whose checkpoints no longer exist in the run or were
+replaced (another SHA-256): its scores belong to a model that is gone; GIFs of the first ``num_videos`` seeds of the
 newest evaluated checkpoint go to ``run_dir/eval/videos/<setup>_seed<seed>_score<score>.gif``.
 """
 
@@ -29,7 +31,7 @@ from pathlib import Path
 from typing import Sequence
 
 from ..tasks import TaskSpec
-from ..io import atomic_write_text
+from ..io import atomic_write_text, file_sha256
 from .rollout import evaluate
 from .stats import summarize
 
@@ -44,6 +46,13 @@ def list_checkpoints(run_dir: Path) -> list[Path]:
     the step is zero-padded, so name order is step order)."""
     root = Path(run_dir) / "checkpoints"
     return sorted(p for p in root.glob("step_*") if p.is_dir())
+
+
+def checkpoint_sha256(ckpt: Path) -> str:
+    """The SHA-256 of a checkpoint's weights file, what an evaluation record names it by."""
+    from ..policies.base import WEIGHTS_NAME
+
+    return file_sha256(Path(ckpt) / WEIGHTS_NAME)
 
 
 def eval_file(run_dir: Path, setup: str) -> Path:
@@ -79,6 +88,10 @@ def evaluate_run(
         ``{setup: [episode dict, ...]}``, each episode ``{"seed", "score", "success", "steps",
         "checkpoint"}`` (checkpoint: the directory name, e.g. ``"step_0020000"``), ordered by
         checkpoint, then seed.
+
+    Interrupted (Ctrl-C, SIGTERM: :class:`~equibot.evaluation.rollout.EvaluationInterrupted`), it
+    keeps every finished episode in ``eval/.<setup>.partial.json``; the same call continues from
+    them (a partial file made with other settings or checkpoints is ignored).
 
     With ``step``, only the checkpoint of that training step is evaluated (``num_checkpoints`` is
     ignored) and everything goes to ``run_dir/eval/step_<step>/`` instead, so an intermediate
@@ -119,16 +132,28 @@ def evaluate_run(
     from ..policies import load_policy
 
     policies = {}
+    hashes = {c.name: checkpoint_sha256(c) for c in ckpts}
     out: dict[str, list[dict]] = {}
     for setup in setups:
         if num_videos > 0 and video_dir.is_dir():
             for old in video_dir.glob(f"{setup}_seed*.gif"):
                 old.unlink(missing_ok=True)
         eps: list[dict] = []
+        progress_file = eval_dir / f".{setup}.partial.json"
+        settings = {"task": task.name, "setup": setup, "seeds": seeds, "checkpoint_sha256": hashes,
+                    "sample_seed": int(sample_seed), "noise": "paired" if paired_noise else "independent",
+                    "max_episode_steps": int(task.max_episode_steps)}
+        kept = _read_partial(progress_file, settings)
         for ci, ckpt in enumerate(ckpts):
             if ckpt.name not in policies:
                 policies[ckpt.name] = load_policy(ckpt)
             newest = ci == len(ckpts) - 1
+            finished = kept.setdefault(ckpt.name, {})
+
+            def keep(result: dict, finished: dict = finished) -> None:
+                finished[str(result["seed"])] = result
+                atomic_write_text(progress_file, json.dumps({"settings": settings, "episodes": kept}) + "\n")
+
             res = evaluate(
                 policies[ckpt.name],
                 task,
@@ -141,6 +166,8 @@ def evaluate_run(
                 paired_noise=paired_noise,
                 progress=progress,
                 desc=f"{run_dir.name} {ckpt.name} {setup}",
+                done={int(seed): r for seed, r in finished.items()},
+                on_result=keep,
             )
             eps.extend({**r, "checkpoint": ckpt.name} for r in res)
         record = {
@@ -150,13 +177,27 @@ def evaluate_run(
             "setup": setup,
             "seeds": seeds,
             "checkpoints": [c.name for c in ckpts],
+            "checkpoint_sha256": hashes,
             "sample_seed": int(sample_seed),
             "noise": "paired" if paired_noise else "independent",
             "episodes": eps,
         }
         atomic_write_text(eval_dir / f"{setup}.json", json.dumps(record, indent=1) + "\n")
+        progress_file.unlink(missing_ok=True)
         out[setup] = eps
     return out
+
+
+def _read_partial(path: Path, settings: dict) -> dict[str, dict[str, dict]]:
+    """The episodes an interrupted evaluation with the same ``settings`` finished, ``{checkpoint:
+    {seed: result}}`` (empty when there is none, or it was made with other settings)."""
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    if not isinstance(data, dict) or data.get("settings") != settings or not isinstance(data.get("episodes"), dict):
+        return {}
+    return data["episodes"]
 
 
 def _read_episodes(run_dir: Path, setup: str) -> tuple[list[dict], list[int]]:
@@ -173,10 +214,29 @@ def _read_episodes(run_dir: Path, setup: str) -> tuple[list[dict], list[int]]:
     eps = data.get("episodes") if isinstance(data, dict) else data
     if not isinstance(eps, list) or not eps:
         raise ValueError(f"{path} holds no episodes; re-run `equibot eval --run {run_dir} --setups {setup}`")
+    _check_scored_checkpoints(run_dir, path, data, eps, setup)
     seeds = data.get("seeds") if isinstance(data, dict) else None
     if seeds is None:
         seeds = sorted({int(e["seed"]) for e in eps})
     return eps, [int(s) for s in seeds]
+
+
+def _check_scored_checkpoints(run_dir: Path, path: Path, data, eps: list[dict], setup: str) -> None:
+    """Raise unless every checkpoint that ``path`` scored is still in the run, unchanged."""
+    recorded = data.get("checkpoint_sha256", {}) if isinstance(data, dict) else {}
+    names = sorted({e["checkpoint"] for e in eps if "checkpoint" in e} | set(recorded))
+    for name in names:
+        ckpt = Path(run_dir) / "checkpoints" / name
+        problem = None
+        if not ckpt.is_dir():
+            problem = "no longer exists"
+        elif name in recorded and checkpoint_sha256(ckpt) != recorded[name]:
+            problem = "has been replaced since (its weights' SHA-256 differs)"
+        if problem:
+            raise ValueError(
+                f"{path} scored checkpoint {name} of {run_dir}, which {problem}: these scores belong to another "
+                f"model; re-run `equibot eval --run {run_dir} --setups {setup}`"
+            )
 
 
 def aggregate(runs: dict[str, Sequence[Path]], setups: Sequence[str]) -> dict:
