@@ -421,3 +421,18 @@ def test_a_truncated_metadata_file_is_reported_by_name(tmp_path, name):
     _damage(tmp_path / "s.zarr" / name, "truncate")
     with pytest.raises(StoreError, match=rf"metadata file .*{name} is not valid JSON.*regenerate it"):
         EpisodeStore.open(tmp_path / "s.zarr")
+
+
+def test_open_to_continue_checks_task_writer_and_chunks(tmp_path):
+    path = tmp_path / "d.zarr"
+    st = EpisodeStore.create(path, STATE, ACTION, num_points=5, extra_keys={"episode_seed": ((), np.int64)})
+    st.append_episode(np.random.rand(3, 5, 3), np.random.rand(3, 4), np.random.rand(3, 4), episode_seed=np.zeros(3, np.int64))
+    st.close()
+    other = Layout([("pos", "point"), ("speed", "scalar")])
+    with pytest.raises(ValueError, match="another task"):
+        EpisodeStore.open_to_continue(path, other, ACTION, "episode_seed", "equibot demos")
+    with pytest.raises(ValueError, match="not written by `equibot human-demos process`.*'recording_key'"):
+        EpisodeStore.open_to_continue(path, STATE, ACTION, "recording_key", "equibot human-demos process")
+    store = EpisodeStore.open_to_continue(path, STATE, ACTION, "episode_seed", "equibot demos")  # the lock was released above
+    assert store.num_episodes == 1
+    store.close()

@@ -76,14 +76,8 @@ def generate_demos(task_name: str, num: int, out: Path, workers: int = 2, seed_s
     task = get_task(task_name)
     out = Path(out)
     if out.exists():
-        store = EpisodeStore.open(out, "a")
-        if store.state_layout != task.state_layout or store.action_layout != task.action_layout:
-            store.close()
-            raise ValueError(f"{out} holds episodes of another task (its layouts differ from {task_name}'s); choose another --out")
-        if "episode_seed" not in store.extra_keys:
-            store.close()
-            raise ValueError(f"{out} was not written by `equibot demos` (it records no episode seeds); choose another --out")
-        store.verify()  # a damaged chunk is reported by name now, not as a codec error mid-append
+        # a damaged chunk is reported by name now, not as a codec error mid-append
+        store = EpisodeStore.open_to_continue(out, task.state_layout, task.action_layout, "episode_seed", "equibot demos")
         done = store.num_episodes
         seeds_done = store.load(["episode_seed"])["episode_seed"] if done else np.zeros(0, dtype=np.int64)
         next_seed = int(seeds_done.max()) + 1 if len(seeds_done) else seed_start

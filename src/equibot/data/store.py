@@ -566,6 +566,29 @@ class EpisodeStore:
         end = self.num_frames
         return {k: self._read(f"data/{k}", self._arrays[k], 0, end) for k in keys}
 
+    @classmethod
+    def open_to_continue(cls, path: str | os.PathLike, state_layout: Layout, action_layout: Layout, key: str,
+                         writer: str) -> "EpisodeStore":
+        """Open a store that ``writer`` (a command, e.g. ``equibot demos``) made earlier, to append to
+        it: the layouts must be the task's and the store must have the writer's extra ``key``; every
+        committed chunk is read once (:meth:`verify`), so damage is reported now, by file.
+
+        Raises:
+            ValueError: the store holds another task's episodes or was written by something else.
+            StoreError: the store is missing, incomplete or damaged.
+        """
+        store = cls.open(path, "a")
+        try:
+            if store.state_layout != state_layout or store.action_layout != action_layout:
+                raise ValueError(f"{path} holds episodes of another task (its layouts differ); choose another --out")
+            if key not in store.extra_keys:
+                raise ValueError(f"{path} was not written by `{writer}` (it records no {key!r}); choose another --out")
+            store.verify()
+        except BaseException:
+            store.close()
+            raise
+        return store
+
     def verify(self) -> None:
         """Read every committed frame of every array once, chunk by chunk.
 

@@ -396,13 +396,8 @@ def process_recordings(paths: Sequence[str | os.PathLike], task_name: str, out: 
     recs = find_recordings(paths)
     out = Path(out)
     if out.exists():
-        store = EpisodeStore.open(out, "a")
-        if store.state_layout != task.state_layout or store.action_layout != task.action_layout:
-            store.close()
-            raise ValueError(f"{out} holds episodes of another task (its layouts differ from {task_name}'s); choose another --out")
-        if "recording_key" not in store.extra_keys:
-            store.close()
-            raise ValueError(f"{out} was not written by `equibot human-demos process` (no recording keys); choose another --out")
+        store = EpisodeStore.open_to_continue(out, task.state_layout, task.action_layout, "recording_key",
+                                              "equibot human-demos process")
         done = set(store.load(["recording_key"])["recording_key"].tolist()) if store.num_episodes else set()
     else:
         out.parent.mkdir(parents=True, exist_ok=True)
