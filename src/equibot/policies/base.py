@@ -28,6 +28,7 @@ from torch import nn
 from ..diffusion import add_noise, make_scheduler, sample_chunk
 from ..io import CheckpointError, atomic_save_safetensors, atomic_write_bytes, describe_weight_mismatch, load_safetensors
 from .config import PolicyConfig
+from .inference import BACKENDS, EagerBackend, cast_floats, make_backend
 
 CHECKPOINT_FORMAT = "equibot-policy"
 CHECKPOINT_VERSION = 1
@@ -50,6 +51,7 @@ class DiffusionPolicyBase(nn.Module):
         self.noise_scheduler = make_scheduler(config.noise_scheduler, config.num_train_timesteps, config.beta_schedule)
         self._obs_queue: deque = deque(maxlen=config.obs_horizon)
         self._action_queue: deque = deque()
+        self._inference_backend = EagerBackend()
 
     # ------------------------------------------------------------------ method-specific parts
     def _encode(self, pc: torch.Tensor, state: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -136,7 +138,7 @@ class DiffusionPolicyBase(nn.Module):
         self._check_cloud(pc)
 
     def _cast(self, data: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        p = next(self.parameters())
+        p = next(self.encoder.parameters())
         return {k: (v.to(device=p.device, dtype=p.dtype) if torch.is_tensor(v) and v.is_floating_point() else v) for k, v in data.items()}
 
     # ------------------------------------------------------------------ training
@@ -183,19 +185,35 @@ class DiffusionPolicyBase(nn.Module):
         ``generator``. The encoder runs once per chunk.
         """
         self._check_inputs(obs, need_action=False)
+        p = next(self.encoder.parameters())  # the encoder's and the sampler's dtype
+        if p.dtype not in (torch.float32, torch.float64):
+            raise ValueError(
+                f"this policy's encoder is in {p.dtype}; sampling needs the encoder and the sampler in float32 or "
+                "float64 (in bfloat16 the schedule's 1 - alpha_bar rounds to 0 and the encoder loses its precision). "
+                "Keep the policy in float32 and call policy.optimize_for_inference('bf16') to run the "
+                "noise-prediction network in bfloat16."
+            )
         obs = self._cast(obs)
-        ctx = self._encode(obs["pc"], obs["state"])
+        with torch.autocast(obs["pc"].device.type, enabled=False):
+            # the encoder in its own (full) precision even under autocast: see equibot.policies.inference
+            ctx = self._encode(obs["pc"], obs["state"])
         b = obs["pc"].shape[0]
-        p = next(self.parameters())
         shape = (b, self.config.pred_horizon, self.config.action_layout.size)
         if initial_noise is None:
             initial_noise = torch.randn(shape, generator=generator, dtype=p.dtype, device=p.device)
         elif tuple(initial_noise.shape) != shape:
             raise ValueError(f"initial_noise must have shape {list(shape)}, got {list(initial_noise.shape)}")
+        backend = self._inference_backend
+        net_dtype = backend.dtype(self)
         self.noise_scheduler.set_timesteps(self.config.num_inference_steps)
-        ctx = self._prepare_sampling(ctx, self.noise_scheduler.timesteps)
+        net_ctx = backend.prepare(self, cast_floats(ctx, net_dtype), self.noise_scheduler.timesteps)
+
+        def denoise(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+            # the network's dtype at its boundary only; the schedule's arithmetic stays in x's
+            return backend.step(self, x.to(net_dtype), t, net_ctx).to(x.dtype)
+
         x0 = sample_chunk(
-            lambda x, t: self._predict_noise(x, t, ctx),
+            denoise,
             self.noise_scheduler,
             self.config.num_inference_steps,
             initial_noise.to(p),
@@ -242,6 +260,39 @@ class DiffusionPolicyBase(nn.Module):
         for net in (self.encoder, self.noise_pred_net):
             net.compile(**compile_kwargs)
         return self
+
+    def optimize_for_inference(self, backend: str) -> "DiffusionPolicyBase":
+        """Run the noise-prediction network of :meth:`predict_action_chunk` on ``backend``, in place.
+
+        ``backend`` is one of ``BACKENDS`` (see :mod:`equibot.policies.inference`): ``"eager"``
+        (PyTorch, the default), ``"bf16"`` (the network's weights and products in bfloat16),
+        ``"compile"`` (``torch.compile`` with frozen weights) or ``"onnxruntime"`` (the FiLM pass
+        and the denoising step exported to ONNX and run by ONNX Runtime). The encoder and the
+        sampler stay in the policy's dtype (float32 or wider) whatever the back-end, and the chunk
+        stays what the eager policy computes up to the back-end's rounding (``tests/test_inference
+        _backends.py`` bounds it at 1e-2 relative, rotation equivariance included). Training
+        (``compute_loss``) is not affected, except by ``"bf16"``, which casts the network's
+        weights: optimise a copy for inference. A policy is optimised once; choosing another
+        back-end afterwards raises. Returns ``self``.
+        """
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        current = self._inference_backend.name
+        if current == backend:
+            return self
+        if current != "eager":
+            raise RuntimeError(f"this policy already runs on the {current!r} back-end; optimise a fresh copy for {backend!r}")
+        if next(self.encoder.parameters()).dtype not in (torch.float32, torch.float64):
+            raise ValueError("optimize_for_inference needs a float32 or float64 policy (the encoder and sampler run in it)")
+        impl = make_backend(backend)
+        impl.install(self)
+        self._inference_backend = impl
+        return self
+
+    @property
+    def inference_backend(self) -> str:
+        """The name of the back-end :meth:`predict_action_chunk` runs the network on."""
+        return self._inference_backend.name
 
     # ------------------------------------------------------------------ checkpoints
     def save_pretrained(self, directory: str | os.PathLike) -> Path:

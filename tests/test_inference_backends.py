@@ -1,0 +1,123 @@
+"""policy.optimize_for_inference: every back-end's chunk matches the fp32 eager policy's (1e-2
+relative, the bound the benchmarks flag) and keeps EquiBot's rotation equivariance; the sampler and
+the encoder stay in float32 whatever the network's dtype."""
+
+import copy
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import rel_err
+from equibot import SIM3, DiffusionPolicy, DiffusionPolicyConfig, EquiBotConfig, EquiBotPolicy
+from equibot.geometry import random_rotation
+from equibot.layouts import eef_state_layout, eef_velocity_action_layout
+
+STATE = eef_state_layout(2)
+ACTION = eef_velocity_action_layout(2)
+TOLERANCE = 1e-2
+
+
+def _policy(kind: str, clip: str = "default"):
+    kw = dict(state_layout=STATE, action_layout=ACTION, noise_scheduler="ddim", num_inference_steps=8)
+    if clip != "default":
+        kw["clip_sample"] = clip
+    torch.manual_seed(0)
+    if kind == "equibot":
+        return EquiBotPolicy(EquiBotConfig.preset("tiny", **kw)).eval()
+    return DiffusionPolicy(DiffusionPolicyConfig.preset("tiny", **kw)).eval()
+
+
+def _inputs(policy, seed=0):
+    cfg = policy.config
+    g = torch.Generator().manual_seed(seed)
+    obs = {"pc": torch.randn(1, cfg.obs_horizon, cfg.num_points, 3, generator=g),
+           "state": torch.randn(1, cfg.obs_horizon, cfg.state_layout.size, generator=g)}
+    noise = 2.0 * torch.randn(1, cfg.pred_horizon, cfg.action_layout.size, generator=g)  # large: clipping is active
+    return obs, noise
+
+
+def _chunk(policy, obs, noise):
+    return policy.predict_action_chunk(obs, initial_noise=noise)
+
+
+def _equivariance_error(policy, obs, noise, seed=0):
+    rot = SIM3(random_rotation(np.random.default_rng(seed)))
+    cfg = policy.config
+    out = _chunk(policy, obs, noise)
+    out_r = _chunk(policy, {"pc": rot.apply_points(obs["pc"]), "state": rot.apply(cfg.state_layout, obs["state"])},
+                   rot.apply(cfg.action_layout, noise))
+    return rel_err(out_r, rot.apply(cfg.action_layout, out))
+
+
+BACKENDS = ["bf16", pytest.param("onnxruntime", marks=pytest.mark.slow)]
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("kind", ["equibot", "dp"])
+def test_backend_matches_fp32_eager(kind, backend):
+    if backend == "onnxruntime":
+        pytest.importorskip("onnxruntime")
+        pytest.importorskip("onnxscript")
+    reference = _policy(kind)
+    policy = copy.deepcopy(reference).optimize_for_inference(backend)
+    assert policy.inference_backend == backend and reference.inference_backend == "eager"
+    assert reference.config.clip_sample != "none"  # the clipped path, where bf16 arithmetic used to divide by zero
+    for seed in range(2):
+        obs, noise = _inputs(reference, seed)
+        expected = _chunk(reference, obs, noise)
+        out = _chunk(policy, obs, noise)
+        assert out.dtype == torch.float32 and torch.isfinite(out).all()
+        assert rel_err(out, expected) <= TOLERANCE
+        assert rel_err(out, expected) > 0 or backend != "bf16"  # bf16 really ran
+    if kind == "equibot":
+        obs, noise = _inputs(reference)
+        assert _equivariance_error(reference, obs, noise) <= 1e-5
+        assert _equivariance_error(policy, obs, noise) <= TOLERANCE
+    else:  # the control: DP is not equivariant, and the check can fail
+        obs, noise = _inputs(reference)
+        assert _equivariance_error(policy, obs, noise) > 5e-2
+
+
+def test_wholesale_bf16_policy_is_refused_with_the_fix():
+    policy = _policy("equibot").to(torch.bfloat16)
+    obs, noise = _inputs(policy)
+    with pytest.raises(ValueError, match="optimize_for_inference"):
+        _chunk(policy, obs, noise)
+
+
+def test_bf16_network_keeps_encoder_and_sampler_in_fp32():
+    policy = _policy("equibot").optimize_for_inference("bf16")
+    assert next(policy.noise_pred_net.parameters()).dtype == torch.bfloat16
+    assert next(policy.encoder.parameters()).dtype == torch.float32
+    seen = []
+    step = policy._inference_backend.step
+
+    def spy(pol, x, t, ctx):
+        seen.append(x.dtype)
+        return step(pol, x, t, ctx)
+
+    policy._inference_backend.step = spy
+    obs, noise = _inputs(policy)
+    out = _chunk(policy, obs, noise)
+    assert set(seen) == {torch.bfloat16} and out.dtype == torch.float32
+
+
+def test_autocast_inference_keeps_encoder_in_fp32():
+    reference = _policy("equibot")
+    obs, noise = _inputs(reference)
+    expected = _chunk(reference, obs, noise)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = _chunk(reference, obs, noise)
+    assert torch.isfinite(out).all() and rel_err(out, expected) <= TOLERANCE
+
+
+def test_switch_is_validated():
+    policy = _policy("dp")
+    with pytest.raises(ValueError, match="backend must be one of"):
+        policy.optimize_for_inference("tensorrt")
+    assert policy.optimize_for_inference("eager") is policy
+    policy.optimize_for_inference("bf16")
+    assert policy.optimize_for_inference("bf16") is policy
+    with pytest.raises(RuntimeError, match="fresh copy"):
+        policy.optimize_for_inference("onnxruntime")
