@@ -3,6 +3,7 @@ directory is on ``sys.path``)."""
 
 from __future__ import annotations
 
+import contextlib
 import platform
 import statistics
 import shlex
@@ -49,3 +50,48 @@ def publish_table(table: str, out: str | None, script: str) -> None:
     print(table)
     if out:
         atomic_write_text(out, f"Command: `python benchmarks/{script} {shlex.join(sys.argv[1:])}`\n\n{table}\n")
+
+
+def chunk_inputs(policy, seed: int = 0):
+    """A random observation (batch 1) with its initial and per-step noise, and the same rotated
+    by a random rotation R: ``(obs, noise, steps, rotated_obs, rotated_noise, rotated_steps, R)``."""
+    import numpy as np
+    import torch
+
+    from equibot import SIM3
+    from equibot.geometry import random_rotation
+
+    cfg = policy.config
+    g = torch.Generator().manual_seed(seed)
+    obs = {"pc": torch.randn(1, cfg.obs_horizon, cfg.num_points, 3, generator=g),
+           "state": torch.randn(1, cfg.obs_horizon, cfg.state_layout.size, generator=g)}
+    shape = (1, cfg.pred_horizon, cfg.action_layout.size)
+    noise = torch.randn(shape, generator=g)
+    steps = torch.randn((cfg.num_inference_steps, *shape), generator=g)
+    rot = SIM3(random_rotation(np.random.default_rng(seed)))
+    robs = {"pc": rot.apply_points(obs["pc"]), "state": rot.apply(cfg.state_layout, obs["state"])}
+    return obs, noise, steps, robs, rot.apply(cfg.action_layout, noise), rot.apply(cfg.action_layout, steps), rot
+
+
+def check_chunk(policy, reference, seed: int = 0, context=contextlib.nullcontext) -> tuple[float, float]:
+    """(relative difference of ``policy``'s chunk from ``reference``'s, rotation-equivariance error
+    of ``policy``), on the inputs of :func:`chunk_inputs`; ``nan`` where the chunk is not finite.
+    ``policy`` runs inside ``context()`` (e.g. autocast), ``reference`` outside it.
+
+    Every inference timing of these benchmarks reports both: a benchmark must not time a path
+    whose output it has not checked."""
+    import torch
+
+    obs, noise, steps, robs, rnoise, rsteps, rot = chunk_inputs(policy, seed)
+    ddpm = policy.config.noise_scheduler == "ddpm"
+    with torch.no_grad():
+        ref = reference.predict_action_chunk(obs, initial_noise=noise, step_noise=steps if ddpm else None)
+        with context():
+            out = policy.predict_action_chunk(obs, initial_noise=noise, step_noise=steps if ddpm else None)
+            rout = policy.predict_action_chunk(robs, initial_noise=rnoise, step_noise=rsteps if ddpm else None)
+    out, rout, ref = out.double(), rout.double(), ref.double()
+    if not (torch.isfinite(out).all() and torch.isfinite(rout).all()):
+        return float("nan"), float("nan")
+    rel = float((out - ref).norm() / ref.norm())
+    equi = float((rout - rot.apply(policy.config.action_layout, out)).norm() / out.norm())
+    return rel, equi

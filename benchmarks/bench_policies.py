@@ -7,7 +7,11 @@ Measures, per policy x configuration x dtype:
 * peak resident memory of a process doing one of those jobs (each job runs in its own process),
   over the whole process and over the timed runs only (after the warm-up; with ``+compile`` the
   warm-up includes the compiler's own memory),
-* counted FLOPs (matrix products and convolutions) of a training step and of one denoising step.
+* counted FLOPs (matrix products and convolutions) of a training step and of one denoising step,
+* for every inference row, what it computed: the chunk's relative difference from the fp32 eager
+  policy's on the same observation and noise, and its rotation-equivariance error
+  (``_common.check_chunk``); a row whose difference exceeds 1e-2 or is not finite is marked
+  **wrong** (its time is not a result).
 
 Times are medians over ``--repeats`` runs after ``--warmup`` untimed runs. Example (what produced
 benchmarks/README.md)::
@@ -29,9 +33,14 @@ import sys
 import time
 from datetime import date
 
-from _common import cpu_description, publish_table
+from _common import check_chunk, cpu_description, publish_table
 
 CONFIGS = {"reference": "reference", "cpu": "cpu"}
+# dtype -> policy.optimize_for_inference back-end (inference kinds only)
+BACKEND_DTYPES = {"bf16-net": "bf16", "onnxruntime": "onnxruntime", "compile-frozen": "compile"}
+INFERENCE_ONLY = (*BACKEND_DTYPES, "fp32+fewcol")
+# largest relative difference from the fp32 eager chunk that a row may have and still be a result
+TOLERANCE = 1e-2
 
 
 def _policy(name: str, config: str, **overrides):
@@ -96,15 +105,15 @@ def run_job(job: dict) -> dict:
         steps = 8 if job["kind"] == "ddim8" else 100
         overrides = {"noise_scheduler": "ddim" if steps == 8 else "ddpm", "num_inference_steps": steps}
     policy = _policy(job["policy"], job["config"], **overrides)
-    if job["dtype"] == "bf16-weights":
-        if job["kind"] == "train":
-            raise ValueError("bf16-weights is an inference-only setting")
-        policy = policy.to(torch.bfloat16)
+    if job["dtype"] in INFERENCE_ONLY and job["kind"] == "train":
+        raise ValueError(f"{job['dtype']} is an inference-only setting")
+    if job["dtype"] in BACKEND_DTYPES:
+        torch.manual_seed(0)
+        reference = _policy(job["policy"], job["config"], **overrides).eval()  # the same weights, fp32 eager
+        policy.optimize_for_inference(BACKEND_DTYPES[job["dtype"]])
     if job["dtype"].endswith("+compile"):
         policy.compile_networks()  # compiles during the warm-up runs
     if job["dtype"] == "fp32+fewcol":
-        if job["kind"] == "train":
-            raise ValueError("fp32+fewcol is an inference-only setting")
         from equibot.nn import fewcol
 
         fewcol.enable()  # batch-1 products on the few-column kernel (built before the timed runs)
@@ -163,6 +172,22 @@ def run_job(job: dict) -> dict:
                 policy.predict_action_chunk(obs, generator=torch.Generator().manual_seed(i))
             if i >= job["warmup"]:
                 times.append(time.perf_counter() - t0)
+        context = lambda: _autocast(job["dtype"])  # noqa: E731
+        if job["dtype"] == "fp32+fewcol":  # the kernel for the checked policy only, not for the reference
+            fewcol.disable()
+
+            @contextlib.contextmanager
+            def context():
+                fewcol.enable()
+                try:
+                    yield
+                finally:
+                    fewcol.disable()
+
+        if job["dtype"] not in BACKEND_DTYPES:
+            torch.manual_seed(0)
+            reference = _policy(job["policy"], job["config"], **overrides).eval()
+        out["rel_diff"], out["equivariance_error"] = check_chunk(policy, reference, context=context)
     out["median_s"] = statistics.median(times)
     out["times_s"] = times
     out["peak_rss_gib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # the whole process
@@ -191,10 +216,11 @@ def main() -> None:
     ap.add_argument("--policies", nargs="+", default=["equibot", "dp"], choices=["equibot", "dp"])
     ap.add_argument("--configs", nargs="+", default=["reference", "cpu"], choices=list(CONFIGS))
     ap.add_argument("--dtypes", nargs="+", default=["fp32", "bf16"],
-                    choices=["fp32", "bf16", "bf16-weights", "fp32+compile", "bf16+compile", "fp32+fewcol"],
-                    help="bf16 = autocast; bf16-weights = policy cast to bfloat16 (inference kinds only); "
-                         "+compile = the networks compiled with torch.compile (compilation happens in the warm-up runs); "
-                         "fp32+fewcol = batch-1 products on equibot.nn.fewcol's kernel (inference kinds only)")
+                    choices=["fp32", "bf16", "fp32+compile", "bf16+compile", *INFERENCE_ONLY],
+                    help="bf16 = autocast; +compile = the networks compiled with torch.compile (compilation happens "
+                         "in the warm-up runs); inference kinds only: bf16-net, onnxruntime and compile-frozen = "
+                         "policy.optimize_for_inference('bf16' / 'onnxruntime' / 'compile'), fp32+fewcol = batch-1 "
+                         "products on equibot.nn.fewcol's kernel")
     ap.add_argument("--kinds", nargs="+", default=["train32", "train8", "ddim8", "ddpm100"],
                     choices=["train32", "train8", "ddim8", "ddpm100"])
     ap.add_argument("--out", help="also write the markdown table to this file")
@@ -221,7 +247,7 @@ def main() -> None:
             for dtype in args.dtypes:
                 cells = {}
                 for kind in args.kinds:
-                    if dtype in ("bf16-weights", "fp32+fewcol") and kind.startswith("train"):
+                    if dtype in INFERENCE_ONLY and kind.startswith("train"):
                         continue
                     job = {"policy": policy, "config": config, "dtype": dtype, "threads": args.threads,
                            "repeats": args.repeats, "warmup": args.warmup, "flops": dtype == "fp32" and kind in ("train32", "ddim8")}
@@ -247,15 +273,23 @@ def main() -> None:
         f"{args.threads} thread(s), random inputs, medians (min–max) of {args.repeats} runs after {args.warmup} warm-up runs, "
         f"{date.today()}.",
         "",
-        "| config | policy | dtype | params | train step B=32 | train step B=8 | peak RSS, process / timed steps (train B=32) | chunk DDIM-8 (B=1) | chunk DDPM-100 (B=1) | peak RSS, process / timed runs (DDIM-8) | GFLOP train B=32 / denoise step / encoder |",
-        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---|",
+        "| config | policy | dtype | params | train step B=32 | train step B=8 | peak RSS, process / timed steps (train B=32) | chunk DDIM-8 (B=1) | chunk DDPM-100 (B=1) | rel. diff vs fp32 (DDIM-8 / DDPM-100) | equivariance error (DDIM-8 / DDPM-100) | peak RSS, process / timed runs (DDIM-8) | GFLOP train B=32 / denoise step / encoder |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
     ]
     for config, policy, dtype, c in rows:
         def t(kind):
             if kind not in c:
                 return "–"
             times = c[kind]["times_s"]
-            return f"{_fmt_time(c[kind]['median_s'])} ({_fmt_time(min(times))}–{_fmt_time(max(times))})"
+            cell = f"{_fmt_time(c[kind]['median_s'])} ({_fmt_time(min(times))}–{_fmt_time(max(times))})"
+            rel = c[kind].get("rel_diff")
+            if rel is not None and not rel <= TOLERANCE:  # nan included
+                cell += " **wrong**"
+            return cell
+
+        def checked(field):
+            vals = [c[k].get(field) for k in ("ddim8", "ddpm100") if k in c]
+            return " / ".join("–" if v is None else f"{v:.1e}" for v in vals) or "–"
 
         def mem(kind):
             if kind not in c:
@@ -268,7 +302,7 @@ def main() -> None:
             fl = f"{c['train32']['gflop']:.1f} / {c['ddim8']['gflop_denoise_step']:.2f} / {c['ddim8']['gflop_encoder']:.2f}"
         params = next(iter(c.values()))["params"]
         lines.append(f"| {config} | {policy} | {dtype} | {params:,} | {t('train32')} | {t('train8')} | {mem('train32')} | "
-                     f"{t('ddim8')} | {t('ddpm100')} | {mem('ddim8')} | {fl} |")
+                     f"{t('ddim8')} | {t('ddpm100')} | {checked('rel_diff')} | {checked('equivariance_error')} | {mem('ddim8')} | {fl} |")
     publish_table("\n".join(lines), args.out, "bench_policies.py")
 
 
