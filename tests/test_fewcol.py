@@ -103,9 +103,9 @@ def test_im2col_equals_unfold(kernel, b, c, length, k, stride, pad):
 
 
 def _vn_reference(q, k, act, scale, bias):
-    from equibot.nn.vn import _vn_activation_formula
+    from equibot.nn.vn import vn_activation_reference
 
-    out = _vn_activation_formula(q.double(), k.double(), act)
+    out = vn_activation_reference(q.double(), k.double(), act)
     if scale is not None:
         out = scale.double()[:, :, None, None] * out + bias.double()[..., None]
     return out

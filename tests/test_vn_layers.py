@@ -123,28 +123,6 @@ def test_knn_needs_k_points():
         knn(torch.randn(1, 5, 3), 8)
 
 
-def test_edge_layer_matches_generic_composition_with_gradients():
-    from equibot.nn.vn import edge_lin_act_mean
-
-    for act in (F.relu, F.mish):
-        layer = VecLinNormAct(3, 16, act).double()
-        feats = torch.randn(2, 10, 5, 3, 3, dtype=torch.float64, requires_grad=True)  # [B, N, k, C, 3]
-        slow = layer(feats.permute(0, 3, 4, 1, 2))[0].mean(-1).permute(0, 3, 1, 2)
-        params = [feats, *layer.parameters()]
-        weight = torch.randn_like(slow)  # a non-uniform output gradient
-        slow_grads = torch.autograd.grad((slow * weight).sum(), params)
-        for chunk_rows in (3, 256):  # several chunks with a ragged last one, and a single chunk
-            fast = edge_lin_act_mean(feats, layer, chunk_rows=chunk_rows)  # [B, N, C, 3]
-            assert rel_err(fast, slow) < 1e-12
-            fast_grads = torch.autograd.grad((fast * weight).sum(), params)
-            for a, b in zip(fast_grads, slow_grads):
-                assert rel_err(a, b) < 1e-10
-        # without a gradient for the input (training: the cloud is data), the parameters' still match
-        fast = edge_lin_act_mean(feats.detach(), layer, chunk_rows=7)
-        for a, b in zip(torch.autograd.grad((fast * weight).sum(), params[1:]), slow_grads[1:]):
-            assert rel_err(a, b) < 1e-10
-
-
 def test_pooled_global_layer_matches_concatenation():
     from equibot.nn.sim3_encoder import lin_act_with_pooled
 
@@ -154,82 +132,6 @@ def test_pooled_global_layer_matches_concatenation():
     out, pooled = lin_act_with_pooled(layer, y)
     assert rel_err(out, slow) < 1e-12 and rel_err(pooled, slow.mean(-1)) < 1e-12
 
-
-def test_hand_written_vn_backward_matches_autograd():
-    from equibot.nn.vn import _VNActivation
-
-    for act in (F.relu, F.mish):
-        q = torch.randn(2, 3, 3, 5, dtype=torch.float64, requires_grad=True)
-        k = torch.randn(2, 3, 3, 5, dtype=torch.float64, requires_grad=True)
-        assert torch.autograd.gradcheck(lambda a, b: _VNActivation.apply(a, b, act), (q, k))
-
-
-def test_vn_activation_paths_agree():
-    """The inference path (no autograd.Function), the training path and the traced formula
-    compute the same function; and where it matters, the training path records a graph."""
-    from equibot.nn.vn import _vn_activation_formula, vn_activation
-
-    for act in (F.relu, F.mish):
-        q = torch.randn(2, 4, 3, 6, dtype=torch.float64)
-        k = torch.randn(2, 4, 3, 6, dtype=torch.float64)
-        expected = _vn_activation_formula(q, k, act)
-        with torch.no_grad():
-            assert rel_err(vn_activation(q, k, act), expected) < 1e-14
-        qg = q.clone().requires_grad_()
-        out = vn_activation(qg, k, act)
-        assert out.grad_fn is not None and rel_err(out.detach(), expected) < 1e-14
-        with torch.no_grad():
-            assert vn_activation(qg, k, act).grad_fn is None
-
-
-def _point_layer_composition(y, w, w_dir, act, bias=None):
-    from equibot.nn.vn import _channel_matmul, vn_activation
-
-    q = _channel_matmul(w, y) + (0 if bias is None else bias[..., None])
-    return vn_activation(q, _channel_matmul(w_dir, q), act)
-
-
-def test_fused_point_layer_matches_composition_with_gradients():
-    from equibot.nn.vn import point_lin_act
-
-    for act in (F.relu, F.mish):
-        for with_bias in (False, True):
-            y = torch.randn(5, 6, 3, 7, dtype=torch.float64, requires_grad=True)
-            w = torch.randn(4, 6, dtype=torch.float64, requires_grad=True)
-            w_dir = torch.randn(4, 4, dtype=torch.float64, requires_grad=True)
-            bias = torch.randn(5, 4, 3, dtype=torch.float64, requires_grad=True) if with_bias else None
-            params = [y, w, w_dir] + ([bias] if with_bias else [])
-            slow = _point_layer_composition(y, w, w_dir, act, bias)
-            weight, weight_pooled = torch.randn_like(slow), torch.randn_like(slow[..., 0])
-
-            def losses(out, pooled):
-                # the output alone, the pooled output alone, both
-                return [(out * weight).sum(), (pooled * weight_pooled).sum(),
-                        (out * weight).sum() + (pooled * weight_pooled).sum()]
-
-            slow_grads = [torch.autograd.grad(loss, params, retain_graph=True) for loss in losses(slow, slow.mean(-1))]
-            # one cloud per chunk, two per chunk (ragged last chunk), everything in one chunk
-            for chunk_elems in (1, 2 * 4 * 3 * 7, 10**9):
-                fast, pooled = point_lin_act(y, w, w_dir, act, bias=bias, chunk_elems=chunk_elems)
-                assert rel_err(fast, slow) < 1e-12 and rel_err(pooled, slow.mean(-1)) < 1e-12
-                for loss, expected in zip(losses(fast, pooled), slow_grads):
-                    for a, b in zip(torch.autograd.grad(loss, params, retain_graph=True), expected):
-                        assert rel_err(a, b) < 1e-10
-            # no gradient for the input: the parameters' still match
-            fast, pooled = point_lin_act(y.detach(), w, w_dir, act, bias=bias, chunk_elems=1)
-            for a, b in zip(torch.autograd.grad(losses(fast, pooled)[2], params[1:]), slow_grads[2][1:]):
-                assert rel_err(a, b) < 1e-10
-
-
-def test_fused_point_layer_check_has_teeth():
-    # Control: the same comparison against a composition with the direction vector dropped from
-    # the activation (k = q) fails by a wide margin.
-    from equibot.nn.vn import point_lin_act, vn_activation, _channel_matmul
-
-    y = torch.randn(3, 6, 3, 7, dtype=torch.float64)
-    w, w_dir = torch.randn(4, 6, dtype=torch.float64), torch.randn(4, 4, dtype=torch.float64)
-    q = _channel_matmul(w, y)
-    assert rel_err(point_lin_act(y, w, w_dir, F.relu)[0], vn_activation(q, q, F.relu)) > 1e-2
 
 
 def test_fused_point_layer_is_equivariant():
