@@ -20,6 +20,18 @@ from torch import nn
 from . import fewcol
 
 
+def weight_matmul(weight: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """``weight`` [O, K] @ ``x`` [K, N] (few columns N at batch 1).
+
+    Under ``torch.export`` (the ONNX back-end) the same product is written as ``(xᵀ weightᵀ)ᵀ``:
+    exported, the weight is then the constant right operand of a MatMul, which ONNX Runtime packs
+    once for its GEMM kernels (as a left operand it is re-read unpacked at every call).
+    """
+    if torch.compiler.is_exporting():
+        return F.linear(x.t(), weight).t()
+    return fewcol.matmul(weight, x)
+
+
 def _tap_ranges(length: int, k: int, stride: int, pad: int) -> tuple[int, list[tuple[int, int, int]]]:
     """Output length L' and, per kernel tap j, (t_lo, t_hi, src): outputs t_lo..t_hi-1 read the
     input at src, src + stride, ... (the other outputs of that tap fall into the zero padding)."""
@@ -106,8 +118,8 @@ class GemmConv1d(nn.Conv1d):
         b = x.shape[0]
         cols = im2col(x[:, :, None], k, self.stride[0], self.padding[0])  # [C*k, B*L']
         weight = self.weight.reshape(out_ch, in_ch * k)
-        if fewcol.eligible(weight, cols):
-            out = fewcol.matmul(weight, cols)
+        if fewcol.eligible(weight, cols) or torch.compiler.is_exporting():
+            out = weight_matmul(weight, cols)
             out = out if self.bias is None else out + self.bias[:, None]
         else:
             out = weight @ cols if self.bias is None else torch.addmm(self.bias[:, None], weight, cols)
@@ -135,7 +147,7 @@ def conv_transpose1d(x: torch.Tensor, weight: torch.Tensor, stride: int, pad: in
     right = x.transpose(0, 1).reshape(c, b * d * length)
     if weight_t is not None and not fewcol.eligible(left, right):
         left = weight_t
-    z = fewcol.matmul(left, right)  # [O*k, B*D*L]
+    z = weight_matmul(left, right)  # [O*k, B*D*L]
     z = z.view(out_ch, k, b, d, length)
     y = z.new_zeros(out_ch, b, d, full)
     for j in range(k):
