@@ -121,3 +121,14 @@ def test_switch_is_validated():
     assert policy.optimize_for_inference("bf16") is policy
     with pytest.raises(RuntimeError, match="fresh copy"):
         policy.optimize_for_inference("onnxruntime")
+
+
+def test_runtime_loads_a_checkpoint_onto_a_backend(tmp_path):
+    from equibot.runtime import load_for_inference
+
+    reference = _policy("equibot")
+    reference.save_pretrained(tmp_path / "ckpt")
+    policy = load_for_inference(tmp_path / "ckpt", "bf16")
+    assert policy.inference_backend == "bf16" and not policy.training
+    obs, noise = _inputs(reference)
+    assert rel_err(_chunk(policy, obs, noise), _chunk(reference, obs, noise)) <= TOLERANCE

@@ -179,7 +179,7 @@ def cmd_eval(a: argparse.Namespace) -> None:
         if a.max_steps:
             task = dataclasses.replace(task, max_episode_steps=a.max_steps)
         res = evaluate_run(Path(run), task, a.setups, a.episodes, a.checkpoints, num_workers=a.workers, num_videos=a.videos,
-                           paired_noise=not a.independent_noise, step=a.step)
+                           paired_noise=not a.independent_noise, step=a.step, inference_backend=a.backend)
         for setup, eps in res.items():
             s = summarize(eps)
             print(f"{run} {setup}: score {s['mean']:.3f} ± {s['std']:.3f}, success {s['success_rate']:.2f} (n={s['n']})")
@@ -300,6 +300,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--independent-noise", action="store_true",
                    help="do not rotate the diffusion noise with a rotated scene (by default it is, which pairs each "
                         "rotated episode with the same seed's original one and changes no method's score distribution)")
+    e.add_argument("--backend", default="eager", choices=["eager", "bf16", "compile", "onnxruntime"],
+                   help="where the policies' noise-prediction network runs (policy.optimize_for_inference; "
+                        "onnxruntime needs the onnx extra)")
     e.set_defaults(func=cmd_eval)
 
     r = sub.add_parser("report", help="aggregate evaluated runs into results.json, a markdown table and a bar chart")

@@ -1,4 +1,5 @@
-"""Process-wide settings for long CPU workloads (training, benchmarks).
+"""Process-wide settings for long CPU workloads (training, benchmarks), and loading a saved policy
+for inference (:func:`load_for_inference`).
 
 ``retain_freed_memory()`` asks glibc's ``malloc`` to keep freed memory for reuse. By default glibc
 serves large blocks (above a threshold that adapts up to 32 MiB) with ``mmap`` and hands freed
@@ -36,3 +37,15 @@ def retain_freed_memory() -> bool:
         return False
     mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
     return bool(mallopt(_M_MMAP_THRESHOLD, _MAX_MMAP_THRESHOLD)) and bool(mallopt(_M_TRIM_THRESHOLD, 2**31 - 1))
+
+
+def load_for_inference(directory, backend: str = "eager", map_location="cpu", **config_overrides):
+    """A saved policy ready to act: loaded (:func:`equibot.policies.load_policy`, with the same
+    sampling ``config_overrides``), in eval mode, its noise-prediction network on ``backend``
+    (:meth:`~equibot.policies.base.DiffusionPolicyBase.optimize_for_inference`: ``"eager"``,
+    ``"bf16"``, ``"compile"`` or ``"onnxruntime"``). What the evaluation (``equibot eval
+    --backend``) and a robot's control loop load."""
+    from .policies import load_policy
+
+    policy = load_policy(directory, map_location, **config_overrides).eval()
+    return policy.optimize_for_inference(backend)

@@ -64,6 +64,7 @@ def evaluate_run(
     sample_seed: int = 0,
     paired_noise: bool = True,
     step: int | None = None,
+    inference_backend: str = "eager",
 ) -> dict:
     """Evaluate the last ``num_checkpoints`` checkpoints of a run on every setup.
 
@@ -78,6 +79,9 @@ def evaluate_run(
         ``{setup: [episode dict, ...]}``, each episode ``{"seed", "score", "success", "steps",
         "checkpoint"}`` (checkpoint: the directory name, e.g. ``"step_0020000"``), ordered by
         checkpoint, then seed.
+
+    ``inference_backend`` is where the policies' noise-prediction network runs
+    (:func:`equibot.runtime.load_for_inference`).
 
     With ``step``, only the checkpoint of that training step is evaluated (``num_checkpoints`` is
     ignored) and everything goes to ``run_dir/eval/step_<step>/`` instead, so an intermediate
@@ -115,7 +119,7 @@ def evaluate_run(
     video_dir = eval_dir / "videos"
     eval_dir.mkdir(parents=True, exist_ok=True)
 
-    from ..policies import load_policy
+    from ..runtime import load_for_inference
 
     policies = {}
     out: dict[str, list[dict]] = {}
@@ -126,7 +130,7 @@ def evaluate_run(
         eps: list[dict] = []
         for ci, ckpt in enumerate(ckpts):
             if ckpt.name not in policies:
-                policies[ckpt.name] = load_policy(ckpt)
+                policies[ckpt.name] = load_for_inference(ckpt, inference_backend)
             newest = ci == len(ckpts) - 1
             res = evaluate(
                 policies[ckpt.name],
