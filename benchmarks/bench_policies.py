@@ -13,11 +13,13 @@ Measures, per policy x configuration x dtype:
   (``_common.check_chunk``); a row whose difference exceeds 1e-2 or is not finite is marked
   **wrong** (its time is not a result).
 
-Times are medians over ``--repeats`` runs after ``--warmup`` untimed runs. Example (what produced
-benchmarks/README.md)::
+Times are medians over ``--repeats`` runs after ``--warmup`` untimed runs. Examples (what produced
+benchmarks/README.md's tables)::
 
     python benchmarks/bench_policies.py --threads 1 --repeats 5 --warmup 2 --dtypes fp32 bf16 fp32+compile \
         --out benchmarks/results-cpu-1thread.md --resume
+    python benchmarks/bench_policies.py --threads 1 --repeats 3 --warmup 1 --configs reference --policies equibot dp \
+        --dtypes fp32 bf16 bf16-net onnxruntime fp32+fewcol --kinds ddim8 --out benchmarks/results-cpu-1thread-checked.md --resume
 """
 
 from __future__ import annotations
@@ -66,8 +68,8 @@ def _inputs(policy, batch: int):
 def _autocast(dtype: str):
     import torch
 
-    # "bf16": autocast (weights stay fp32); "bf16-weights": the whole policy cast to bfloat16;
-    # a "+compile" suffix: the same with the networks compiled (policy.compile_networks()).
+    # "bf16": autocast (weights stay fp32; predict_action_chunk keeps the encoder and the sampler in
+    # fp32); a "+compile" suffix: the same with the networks compiled (policy.compile_networks()).
     return torch.autocast("cpu", dtype=torch.bfloat16) if dtype.split("+")[0] == "bf16" else contextlib.nullcontext()
 
 

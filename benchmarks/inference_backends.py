@@ -9,8 +9,8 @@ error ``|f(R·obs, R·noise) - R·f(obs, noise)| / |f(obs, noise)|`` (EquiBot's 
 Policy is not equivariant, its row is the control). A row whose difference exceeds ``--tolerance``
 or is not finite is marked **wrong** and its time is not to be read as a result. Example::
 
-    python benchmarks/inference_backends.py --threads 1 --rounds 5 --policies equibot dp \
-        --variants eager fewcol onnxruntime bf16 --out benchmarks/results-inference-backends.md
+    python benchmarks/inference_backends.py --threads 1 --rounds 4 --warmup 1 --policies equibot dp \
+        --variants eager fewcol onnxruntime bf16 compile --out benchmarks/results-inference-backends.md
 """
 
 from __future__ import annotations
