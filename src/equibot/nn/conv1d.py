@@ -85,6 +85,13 @@ def im2col(x: torch.Tensor, k: int, stride: int = 1, pad: int = 0) -> torch.Tens
     """x [B, C, D, L] -> columns [C*k, B*D*L'] with row (c, j) holding x[:, c, :, t*stride + j - pad]
     (zero outside 0..L-1), so that ``conv.weight.reshape(O, C*k) @ columns`` is the convolution
     over L, applied alike to each of the D rows (D = 3 for vector features, 1 for plain ones)."""
+    if torch.compiler.is_exporting():
+        # Exported (ONNX), unfold becomes a Gather over an index tensor; k strided slices of the
+        # padded input are the same columns at the cost of a copy.
+        xp = F.pad(x, (pad, pad))
+        out_len = (x.shape[-1] + 2 * pad - k) // stride + 1
+        taps = torch.stack([xp[..., j : j + stride * (out_len - 1) + 1 : stride] for j in range(k)], dim=2)  # [B, C, k, D, L']
+        return taps.permute(1, 2, 0, 3, 4).reshape(x.shape[1] * k, -1)
     if torch.compiler.is_compiling() or not (x.requires_grad and torch.is_grad_enabled()):
         # Compiled, the plain unfold is fused and its backward derived; without a gradient for x
         # (inference, or an input that is data) it is fewer operations than the tap loop, and with
