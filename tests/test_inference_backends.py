@@ -132,3 +132,32 @@ def test_runtime_loads_a_checkpoint_onto_a_backend(tmp_path):
     assert policy.inference_backend == "bf16" and not policy.training
     obs, noise = _inputs(reference)
     assert rel_err(_chunk(policy, obs, noise), _chunk(reference, obs, noise)) <= TOLERANCE
+
+
+def test_exported_columns_and_products_equal_eager():
+    # Under export im2col is written as strided slices and the weight products with the weight on
+    # the right (equibot.nn.conv1d); the exported graph must compute the same numbers.
+    pytest.importorskip("onnxruntime")
+    pytest.importorskip("onnxscript")
+    import io
+
+    import onnxruntime as ort
+
+    from equibot.nn.conv1d import im2col, weight_matmul
+
+    w = torch.randn(6, 15)
+
+    class Columns(torch.nn.Module):
+        def forward(self, x):
+            return im2col(x, 3, 1, 1), im2col(x, 3, 2, 1), im2col(x, 4, 1, 0), weight_matmul(w, im2col(x, 3, 1, 1))
+
+    x = torch.randn(2, 5, 3, 8)
+    buf = io.BytesIO()
+    torch.onnx.export(Columns(), (x,), buf, dynamo=True, verbose=False)
+    sess = ort.InferenceSession(buf.getvalue(), providers=["CPUExecutionProvider"])
+    outs = sess.run(None, {sess.get_inputs()[0].name: x.numpy()})
+    with torch.no_grad():
+        expected = [im2col(x, 3, 1, 1), im2col(x, 3, 2, 1), im2col(x, 4, 1, 0), w @ im2col(x, 3, 1, 1)]
+    for out, exp in zip(outs[:3], expected[:3]):
+        assert torch.equal(torch.from_numpy(out), exp)
+    assert rel_err(torch.from_numpy(outs[3]), expected[3]) < 1e-6
