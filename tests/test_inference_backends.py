@@ -3,6 +3,7 @@ relative, the bound the benchmarks flag) and keeps EquiBot's rotation equivarian
 the encoder stay in float32 whatever the network's dtype."""
 
 import copy
+import os
 
 import numpy as np
 import pytest
@@ -50,7 +51,9 @@ def _equivariance_error(policy, obs, noise, seed=0):
     return rel_err(out_r, rot.apply(cfg.action_layout, out))
 
 
-BACKENDS = ["bf16", pytest.param("onnxruntime", marks=pytest.mark.slow)]
+_COMPILE = pytest.mark.skipif(os.environ.get("EQUIBOT_COMPILE_TESTS") != "1",
+                              reason="compiles for minutes on CPU; set EQUIBOT_COMPILE_TESTS=1 to run")
+BACKENDS = ["bf16", pytest.param("onnxruntime", marks=pytest.mark.slow), pytest.param("compile", marks=[pytest.mark.slow, _COMPILE])]
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
