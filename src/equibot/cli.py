@@ -265,7 +265,8 @@ def cmd_eval(a: argparse.Namespace) -> None:
             task = dataclasses.replace(task, max_episode_steps=a.max_steps)
         try:
             res = evaluate_run(Path(run), task, a.setups, a.episodes, a.checkpoints, num_workers=a.workers,
-                               num_videos=a.videos, paired_noise=not a.independent_noise, step=a.step)
+                               num_videos=a.videos, paired_noise=not a.independent_noise, step=a.step,
+                               inference_backend=a.backend)
         except KeyboardInterrupt as e:
             e.hint = f"Every finished episode is kept under {Path(run) / 'eval'}; the same command continues from them."
             raise
@@ -520,6 +521,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--independent-noise", action="store_true",
                    help="do not rotate the diffusion noise with a rotated scene (by default it is, which pairs each "
                         "rotated episode with the same seed's original one and changes no method's score distribution)")
+    e.add_argument("--backend", default="eager", choices=["eager", "bf16", "compile", "onnxruntime"],
+                   help="where the policies' noise-prediction network runs (policy.optimize_for_inference; "
+                        "onnxruntime needs the onnx extra)")
     e.set_defaults(func=cmd_eval)
 
     r = sub.add_parser("report", help="aggregate evaluated runs into results.json, a markdown table and a bar chart")

@@ -1,5 +1,6 @@
 """Process-wide settings, for entry points (the ``equibot`` command, experiment and benchmark
-scripts) and programs that ask for them; importing equibot or building an environment applies none.
+scripts) and programs that ask for them (importing equibot or building an environment applies
+none), and loading a saved policy for inference (:func:`load_for_inference`).
 
 ``retain_freed_memory()`` asks glibc's ``malloc`` to keep freed memory for reuse. By default glibc
 serves large blocks (above a threshold that adapts up to 32 MiB) with ``mmap`` and hands freed
@@ -49,3 +50,15 @@ def use_offscreen_rendering(backend: str = "egl") -> str:
     ``mujoco`` (robosuite included). Child processes started afterwards inherit the setting.
     """
     return os.environ.setdefault("MUJOCO_GL", backend)
+
+
+def load_for_inference(directory, backend: str = "eager", map_location="cpu", **config_overrides):
+    """A saved policy ready to act: loaded (:func:`equibot.policies.load_policy`, with the same
+    sampling ``config_overrides``), in eval mode, its noise-prediction network on ``backend``
+    (:meth:`~equibot.policies.base.DiffusionPolicyBase.optimize_for_inference`: ``"eager"``,
+    ``"bf16"``, ``"compile"`` or ``"onnxruntime"``). What the evaluation (``equibot eval
+    --backend``) and a robot's control loop load."""
+    from .policies import load_policy
+
+    policy = load_policy(directory, map_location, **config_overrides).eval()
+    return policy.optimize_for_inference(backend)

@@ -74,6 +74,7 @@ def evaluate_run(
     sample_seed: int = 0,
     paired_noise: bool = True,
     step: int | None = None,
+    inference_backend: str = "eager",
 ) -> dict:
     """Evaluate the last ``num_checkpoints`` checkpoints of a run on every setup.
 
@@ -92,6 +93,9 @@ def evaluate_run(
     Interrupted (Ctrl-C, SIGTERM: :class:`~equibot.evaluation.rollout.EvaluationInterrupted`), it
     keeps every finished episode in ``eval/.<setup>.partial.json``; the same call continues from
     them (a partial file made with other settings or checkpoints is ignored).
+
+    ``inference_backend`` is where the policies' noise-prediction network runs
+    (:func:`equibot.runtime.load_for_inference`).
 
     With ``step``, only the checkpoint of that training step is evaluated (``num_checkpoints`` is
     ignored) and everything goes to ``run_dir/eval/step_<step>/`` instead, so an intermediate
@@ -129,7 +133,7 @@ def evaluate_run(
     video_dir = eval_dir / "videos"
     eval_dir.mkdir(parents=True, exist_ok=True)
 
-    from ..policies import load_policy
+    from ..runtime import load_for_inference
 
     policies = {}
     hashes = {c.name: checkpoint_sha256(c) for c in ckpts}
@@ -146,7 +150,7 @@ def evaluate_run(
         kept = _read_partial(progress_file, settings)
         for ci, ckpt in enumerate(ckpts):
             if ckpt.name not in policies:
-                policies[ckpt.name] = load_policy(ckpt)
+                policies[ckpt.name] = load_for_inference(ckpt, inference_backend)
             newest = ci == len(ckpts) - 1
             finished = kept.setdefault(ckpt.name, {})
 
