@@ -15,7 +15,8 @@ Protocol of :func:`evaluate` (one call = one policy × one OOD setup × a list o
   episodes. Receding horizon as Diffusion Policy / EquiBot: keep the last ``Ho`` observations of
   each episode (at the start the history is ``Ho`` copies of the first observation), predict a
   chunk of ``Hp`` actions, execute its first ``Ha`` (an episode that finishes inside the chunk
-  stops there), observe, predict again.
+  stops there), observe, predict again — one :class:`equibot.deploy.ChunkController` per episode,
+  the controller deployment uses, with a clock of one unit per step and no inference latency.
 * Each observed cloud ``[N, 3]`` is subsampled once, when it arrives, to
   ``policy.config.num_points`` points: without replacement when ``N`` is larger, with replacement
   when smaller, unchanged when equal.
@@ -50,7 +51,6 @@ from __future__ import annotations
 
 import inspect
 import math
-from collections import deque
 from functools import partial
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -60,6 +60,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
+from ..deploy.controller import ChunkController, Frame
 from ..tasks import TaskSpec
 
 __all__ = ["evaluate", "write_gif", "episode_streams", "subsample_cloud", "MAX_ENVS_PER_CHUNK"]
@@ -405,10 +406,11 @@ def _run_chunk(
         streams = [episode_streams(sample_seed, s) for s in seeds]
         pcs, states = flat(obs["pc"]), flat(obs["state"])
         rotate_noise = _noise_rotations(flat(info["scene_rotation"])[:n], getattr(cfg, "action_layout", None)) if paired_noise else None
-        hist = []
+        # One receding-horizon controller per episode; its clock counts the episode's steps and
+        # prediction takes no time (every chunk is executed from its first action).
+        ctls = [ChunkController(ho, hp, ha, control_period=1.0) for _ in range(n)]
         for i in range(n):
-            frame = (subsample_cloud(pcs[i], num_points, streams[i][0]), states[i].copy())
-            hist.append(deque([frame] * ho, maxlen=ho))
+            ctls[i].observe(Frame(0.0, subsample_cloud(pcs[i], num_points, streams[i][0]), states[i].copy()))
         style = _call_style(policy)
         step_noise = style == "noise" and _needs_step_noise(policy)
         dtype, device = _policy_dtype_device(policy)
@@ -434,9 +436,10 @@ def _run_chunk(
         collect(info)
         while not done[:n].all():
             active = [i for i in range(n) if not done[i]]
+            windows = [ctls[i].window() for i in active]
             window = {
-                "pc": torch.as_tensor(np.stack([np.stack([f[0] for f in hist[i]]) for i in active]), dtype=torch.float32),
-                "state": torch.as_tensor(np.stack([np.stack([f[1] for f in hist[i]]) for i in active]), dtype=torch.float32),
+                "pc": torch.as_tensor(np.stack([w["pc"] for w in windows]), dtype=torch.float32),
+                "state": torch.as_tensor(np.stack([w["state"] for w in windows]), dtype=torch.float32),
             }
             kwargs: dict[str, Any] = {}
             if style == "noise":
@@ -461,15 +464,18 @@ def _run_chunk(
                     f"predict_action_chunk returned shape {list(pred.shape)}, expected [{len(active)}, {hp}, {act_dim}] "
                     "(batch, pred_horizon, the environment's action size)"
                 )
-            for j in range(min(ha, hp)):
-                for b, i in enumerate(active):
-                    actions[i] = pred[b, j]
+            for b, i in enumerate(active):
+                ctls[i].accept_chunk(pred[b], observed_at=ctls[i].observed_at, ready_at=ctls[i].observed_at)
+            for _ in range(ha):
+                for i in active:
+                    actions[i] = ctls[i].next_action()
                 obs, _, _, _, info = vec.step(actions.reshape(workers, k, act_dim))
                 new_done = flat(info["done"])
                 pcs, states = flat(obs["pc"]), flat(obs["state"])
                 for i in active:
                     if not done[i]:
-                        hist[i].append((subsample_cloud(pcs[i], num_points, streams[i][0]), states[i].copy()))
+                        t = ctls[i].observed_at + 1.0
+                        ctls[i].observe(Frame(t, subsample_cloud(pcs[i], num_points, streams[i][0]), states[i].copy()))
                 done = new_done.copy()
                 collect(info)
                 if done[active].all():
