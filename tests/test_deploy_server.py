@@ -103,6 +103,17 @@ def test_each_session_has_its_own_history_padded_with_its_first_frame(service):
     assert service.handle(req("close", "a"))["ok"] and "a" not in service.sessions
 
 
+def test_observe_appends_a_frame_without_predicting(service):
+    service.handle(req("reset"))
+    assert service.handle(req("observe", frame=frame(0.0, 1.0)))["history"] == 1
+    assert service.policy.calls == 0
+    r = service.handle(req("predict", frame=frame(0.1, 2.0)))
+    assert r["history"] == 2 and service.policy.calls == 1
+    np.testing.assert_array_equal(r["chunk"][0], [2.0, 1.0])  # the observed frame is the window's oldest
+    r = service.handle(req("observe", frame=frame(0.0, 3.0)))  # older than the last frame: refused
+    assert not r["ok"] and "older" in r["error"] and service.sessions["a"].frames == 2
+
+
 def nan_frame():
     f = frame(1.0, 0.0)
     f["state"] = encode_array(np.array([0.0, np.nan, 0.0]))
@@ -123,6 +134,8 @@ BAD_REQUESTS = {
     "wrong protocol version": {**req("predict", frame=frame(1.0, 0.0)), "v": 99},
     "session name too long": req("reset", session="x" * 500),
     "bad seed": req("predict", frame=frame(1.0, 0.0), seed=-3),
+    "observe with a NaN state": req("observe", frame=nan_frame()),
+    "observe an unknown session": req("observe", session="nobody", frame=frame(1.0, 0.0)),
 }
 
 

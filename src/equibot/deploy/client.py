@@ -84,6 +84,13 @@ class PolicyClient:
         """Open (or restart) this client's session: its observation history starts empty."""
         self.request("reset", seed=seed)
 
+    def observe(self, pc: np.ndarray, state: np.ndarray, time: float | None = None) -> int:
+        """Append a frame to the session's history without predicting (``pc`` [N, 3], ``state`` [S],
+        ``time`` seconds, default now); returns the frames the session has received."""
+        frame = {"time": float(time if time is not None else _now()), "pc": encode_array(np.asarray(pc)),
+                 "state": encode_array(np.asarray(state))}
+        return int(self.request("observe", frame=frame)["history"])
+
     def predict(self, pc: np.ndarray, state: np.ndarray, time: float | None = None, seed: int | None = None) -> dict[str, Any]:
         """Send the newest frame (``pc`` [N, 3], ``state`` [S], its ``time`` in seconds, default
         now) and get ``{"chunk": [Hp, A], "observed_at", "inference_s", "history"}``."""

@@ -7,15 +7,18 @@ bytes without pickling (nothing received is ever executed).
 
 Requests (version 1), one msgpack map each::
 
-    {"v": 1, "id": int, "op": "info" | "reset" | "predict" | "close",
-     "token": str (required when the server has one), "session": str (reset/predict/close),
-     "frame": {"time": float seconds, "pc": array [N, 3], "state": array [S]} (predict),
+    {"v": 1, "id": int, "op": "info" | "reset" | "observe" | "predict" | "close",
+     "token": str (required when the server has one), "session": str (reset/observe/predict/close),
+     "frame": {"time": float seconds, "pc": array [N, 3], "state": array [S]} (observe/predict),
      "seed": int (predict, optional: the initial noise's generator seed)}
 
 Replies: ``{"id": <the request's id>, "ok": true, ...}`` or ``{"id": ..., "ok": false, "error": str}``.
 ``predict`` appends the frame to the session's observation history (padded with its first frame at
 a session's start) and replies ``{"chunk": array [Hp, A] float32, "observed_at": the frame's time,
-"inference_s": float, "history": frames received}``. An array is ``{"nd": [dtype str, shape,
+"inference_s": float, "history": frames received}``. ``observe`` appends the frame without predicting
+and replies ``{"history": frames received}``: a robot that observes every control period but
+predicts only every few periods sends the frames in between with it, so that the window the policy
+sees holds consecutive frames, as in training. An array is ``{"nd": [dtype str, shape,
 bytes]}`` with dtype ``"<f4"`` or ``"<f8"``.
 """
 
@@ -27,7 +30,7 @@ import msgpack
 import numpy as np
 
 PROTOCOL_VERSION = 1
-OPS = ("info", "reset", "predict", "close")
+OPS = ("info", "reset", "observe", "predict", "close")
 ARRAY_DTYPES = ("<f4", "<f8")
 MAX_SESSION_NAME = 128
 

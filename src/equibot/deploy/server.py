@@ -107,6 +107,8 @@ class PolicyService:
             if self.sessions.pop(name, None) is None:
                 raise ProtocolError(f"unknown session {name!r}")
             return {"session": name}
+        if op == "observe":
+            return self._observe(name, request)
         return self._predict(name, request)
 
     def info(self) -> dict[str, Any]:
@@ -157,18 +159,36 @@ class PolicyService:
             raise ProtocolError(f"frame time {t} is older than the session's last frame ({session.history.latest.time})")
         return Frame(float(t), pc, state)
 
-    def _predict(self, name: str, request: dict[str, Any]) -> dict[str, Any]:
+    def _session(self, name: str) -> _Session:
         session = self.sessions.get(name)
         if session is None:
             raise ProtocolError(f"unknown session {name!r}: open it with 'reset' first")
-        seed = request.get("seed")
-        if seed is not None and not (isinstance(seed, int) and 0 <= seed < 2**63):
-            raise ProtocolError("'seed' must be a non-negative integer")
+        return session
+
+    def _sampled_frame(self, request: dict[str, Any], session: _Session) -> Frame:
+        """The request's checked frame with ``num_points`` points (the session's generator picks them)."""
         frame = self._frame(request, session)
         n = frame.pc.shape[0]
         if n != self.num_points:
             idx = session.rng.choice(n, size=self.num_points, replace=n < self.num_points)
             frame = Frame(frame.time, frame.pc[idx], frame.state)
+        return frame
+
+    def _observe(self, name: str, request: dict[str, Any]) -> dict[str, Any]:
+        session = self._session(name)
+        frame = self._sampled_frame(request, session)
+        session.history.append(frame)
+        session.frames += 1
+        session.last_used = self.clock()
+        self.sessions.move_to_end(name)
+        return {"session": name, "history": session.frames}
+
+    def _predict(self, name: str, request: dict[str, Any]) -> dict[str, Any]:
+        session = self._session(name)
+        seed = request.get("seed")
+        if seed is not None and not (isinstance(seed, int) and 0 <= seed < 2**63):
+            raise ProtocolError("'seed' must be a non-negative integer")
+        frame = self._sampled_frame(request, session)
         history = session.history.copy()  # the session's own history changes only if the policy can act
         history.append(frame)
         window = history.window()
