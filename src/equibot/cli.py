@@ -291,6 +291,63 @@ def cmd_serve(a: argparse.Namespace) -> None:
         print(f"stopped after {server.requests} requests", flush=True)
 
 
+def cmd_deploy(a: argparse.Namespace) -> None:
+    from .deploy.robot import SimRobot
+    from .deploy.runtime import InferenceFailure, Runtime
+    from .evaluation.stats import summarize
+    from .tasks import get_task
+
+    if (a.policy is None) == (a.server is None):
+        raise ValueError("give --policy DIR (a local policy) or --server ADDR (equibot serve), exactly one")
+    if a.latency_ms is not None and a.latency_periods is not None:
+        raise ValueError("give --latency-ms (a real-time run) or --latency-periods (a lockstep run in simulated time), not both")
+    if a.episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {a.episodes}")
+    task = get_task(a.task)
+    task.check_setups([a.setup])
+    realtime = a.latency_ms is not None
+    policy = str(resolve_policy_dir(a.policy)) if a.policy else None
+    token = a.token or os.environ.get("EQUIBOT_SERVE_TOKEN") or None
+    overrides = {"num_inference_steps": a.steps} if a.steps else {}
+    latency = dict(latency_ms=a.latency_ms) if realtime else dict(latency_periods=a.latency_periods or 0)
+    mode = f"real time, {a.latency_ms:g} ms injected latency" if realtime else f"lockstep, {a.latency_periods or 0} periods injected latency"
+    episodes = []
+    try:
+        with Runtime(policy=policy, server=a.server, token=token, sample_seed=a.sample_seed, overrides=overrides,
+                     threads=a.threads, realtime=realtime) as rt:
+            info = rt.info
+            print(f"deploying {info.get('policy_type')} from {a.server or policy} on {a.task} ({a.setup}); {mode}, latency rule "
+                  f"{'off' if a.no_latency_rule else 'on'} (Ho={info['obs_horizon']}, Hp={info['pred_horizon']}, "
+                  f"Ha={info['action_horizon']})", flush=True)
+            for i, seed in enumerate(range(a.seed, a.seed + a.episodes)):
+                robot = SimRobot(task, a.setup, seed, realtime=realtime)
+                try:
+                    r = rt.run_episode(robot, seed, latency_rule=not a.no_latency_rule, replan_at=a.replan_at,
+                                       inference_timeout_s=a.timeout, max_steps=a.max_steps, **latency)
+                finally:
+                    robot.close()
+                episodes.append(r)
+                lat = r["first_action_latency_s"] or r["latency_s"]
+                print(f"episode {i} (seed {seed}): score {r['score']:.3f}, success {r['success']}, {r['steps']} steps, "
+                      f"{r['chunks']} chunks, skipped {r['skipped'][:1] and round(sum(r['skipped']) / len(r['skipped']), 2)} "
+                      f"per chunk, held {r['held']}, latency {1000 * sum(lat) / max(1, len(lat)):.1f} ms"
+                      + (f"; STOPPED: {r['error']}" if r["error"] else ""), flush=True)
+    except InferenceFailure as e:
+        print(f"equibot deploy: error: {e}", file=sys.stderr)
+        sys.exit(1)
+    summary = summarize([{"score": r["score"], "success": r["success"]} for r in episodes])
+    out = Path(a.out or f"runs/deploy/{a.task}_{a.setup}.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    record = {"task": a.task, "setup": a.setup, "policy": policy, "server": a.server, "mode": "realtime" if realtime else "lockstep",
+              "latency_ms": a.latency_ms, "latency_periods": None if realtime else (a.latency_periods or 0),
+              "latency_rule": not a.no_latency_rule, "summary": summary, "episodes": episodes}
+    out.write_text(json.dumps(record, indent=2))
+    print(f"mean score {summary['mean']:.3f} ± {summary['std']:.3f}, success rate {summary['success_rate']:.2f} "
+          f"over {summary['n']} episodes; results in {out}", flush=True)
+    if any(r["error"] for r in episodes):
+        sys.exit(1)
+
+
 # ------------------------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
     from .tasks import METHODS, task_names
@@ -379,6 +436,33 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--max-request-mb", type=int, default=16, help="largest request accepted, MiB (default 16)")
     sv.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
     sv.set_defaults(func=cmd_serve)
+
+    dp = sub.add_parser("deploy", help="run a simulated task through the deployment runtime (the simulator as the robot)",
+                        description="Run a policy on a simulated task through the whole robot stack: observation, "
+                                    "inference and execution processes, the latency rule (skip the actions whose time has "
+                                    "passed, then execute Ha), the safe hold. --latency-periods K runs in simulated time "
+                                    "(the chunk predicted from step t's observation arrives at step t + K); --latency-ms X "
+                                    "runs in real time, each chunk released X ms after its observation at the earliest.")
+    dp.add_argument("--task", required=True, help="task name (pusht, fold, ...)")
+    dp.add_argument("--policy", default=None, help="checkpoint directory, or a run directory (its latest checkpoint)")
+    dp.add_argument("--server", default=None, metavar="ADDR", help="use equibot serve at ADDR (tcp://host:port) instead of --policy")
+    dp.add_argument("--token", default=None, help="the server's token (default: $EQUIBOT_SERVE_TOKEN)")
+    dp.add_argument("--setup", default="original", help="OOD setup of the scenes (default original)")
+    dp.add_argument("--episodes", type=int, default=1, help="episodes, seeds --seed, --seed + 1, ... (default 1)")
+    dp.add_argument("--seed", type=int, default=0, help="first episode seed (default 0)")
+    dp.add_argument("--sample-seed", type=int, default=0, help="seeds downsampling and diffusion noise (default 0)")
+    dp.add_argument("--latency-ms", type=float, default=None, metavar="X", help="real time, X ms injected inference latency")
+    dp.add_argument("--latency-periods", type=int, default=None, metavar="K",
+                    help="simulated time, K control periods injected inference latency (default 0)")
+    dp.add_argument("--no-latency-rule", action="store_true", help="execute each chunk from its start (skip nothing)")
+    dp.add_argument("--replan-at", type=int, default=None, metavar="N",
+                    help="request the next chunk when N actions remain (default: the latency in periods)")
+    dp.add_argument("--timeout", type=float, default=5.0, metavar="S", help="stop the robot if inference has not answered in S s")
+    dp.add_argument("--max-steps", type=int, default=None, help="commands per episode at most (default: the task's horizon)")
+    dp.add_argument("--steps", type=int, default=None, metavar="K", help="denoising steps (default: the checkpoint's)")
+    dp.add_argument("--threads", type=int, default=None, help="torch threads for inference (default: torch's)")
+    dp.add_argument("--out", default=None, help="results JSON (default runs/deploy/<task>_<setup>.json)")
+    dp.set_defaults(func=cmd_deploy)
     return p
 
 

@@ -1,0 +1,231 @@
+"""The deployment runtime: the latency rule in lockstep and real time, the safe hold, failures of
+the inference process, agreement with evaluation, the simulated robot and ``equibot deploy``."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from deploy_fakes import HA, NoisyPushTPolicy, StepPolicy, StepRobot
+from equibot.deploy.robot import Robot, SimRobot, safe_command
+from equibot.deploy.runtime import Runtime
+from equibot.envs.pusht import PushTEnv
+from equibot.evaluation.rollout import evaluate
+from equibot.tasks import get_task
+
+
+@pytest.fixture(scope="module")
+def lockstep():
+    with Runtime(StepPolicy()) as rt:
+        yield rt
+
+
+def executed(robot):
+    return [(step, value) for step, _, kind, value in robot.log if kind == "act"]
+
+
+@pytest.mark.parametrize("k", [0, 1, 2, 3])
+def test_lockstep_latency_rule_skips_k_then_executes_ha(lockstep, k):
+    """Chunk action i names the step it is meant for. With the rule every executed action is the one
+    meant for its step; without it each is k steps late. Always Ha actions per chunk, k skipped."""
+    robot = StepRobot(steps=24)
+    out = lockstep.run_episode(robot, seed=0, latency_periods=k)
+    assert out["error"] is None and out["steps"] == 24
+    assert executed(robot) == [(s, float(s)) for s in range(k, 24)]  # on time, from step k on
+    assert [kind for _, _, kind, _ in robot.log[:k]] == ["stop"] * k  # the first chunk is in flight: hold
+    assert out["skipped"] == [k] * out["chunks"] and out["latency_s"] == pytest.approx([k * 0.1] * out["chunks"])
+    assert out["chunks"] == -(-(24 - k) // HA) and out["held"] == k  # the last chunk is cut by the episode end
+
+    robot = StepRobot(steps=24)
+    out = lockstep.run_episode(robot, seed=0, latency_periods=k, latency_rule=False)
+    assert executed(robot) == [(s, float(s - k)) for s in range(k, 24)]  # executed from the start: k late
+    assert out["skipped"] == [0] * out["chunks"]
+
+
+def test_safe_hold_while_no_chunk_is_ready(lockstep):
+    """Asking for the next chunk only when the queue is empty (replan_at=0) with 2 periods of latency:
+    the robot holds (stop) for 2 periods before every chunk, then executes Ha actions."""
+    robot = StepRobot(steps=18)
+    out = lockstep.run_episode(robot, seed=0, latency_periods=2, replan_at=0)
+    kinds = "".join("s" if kind == "stop" else "a" for _, _, kind, _ in robot.log)
+    assert kinds == "ss" + "aaaa" + "ss" + "aaaa" + "ss" + "aaaa"
+    assert out["held"] == 6 and executed(robot)[:4] == [(2, 2.0), (3, 3.0), (4, 4.0), (5, 5.0)]
+
+
+def test_latency_periods_must_leave_actions(lockstep):
+    with pytest.raises(ValueError, match="below the action horizon"):
+        lockstep.run_episode(StepRobot(), latency_periods=HA)
+    with pytest.raises(ValueError, match="takes latency_periods"):
+        lockstep.run_episode(StepRobot(), latency_ms=10.0)
+    with pytest.raises(ValueError, match="clock"):
+        lockstep.run_episode(StepRobot(realtime=True), latency_periods=0)
+
+
+def test_realtime_slow_inference_holds_then_executes_on_time():
+    """Real time, 50 ms periods, 180 ms of inference: the executor keeps ticking (holding until the
+    first chunk), and with the rule each executed action is the one meant for about its tick."""
+    with Runtime(StepPolicy(sleep_s=0.18), realtime=True) as rt:
+        robot = StepRobot(steps=30, control_period=0.05, realtime=True)
+        out = rt.run_episode(robot, seed=0, latency_ms=0.0)
+    assert out["error"] is None and out["steps"] == 30
+    ticks = [t for _, t, _, _ in robot.log]
+    assert np.median(np.diff(ticks)) == pytest.approx(0.05, abs=0.01)  # the loop kept its rate
+    assert out["held"] >= 3 and robot.log[0][2] == "stop"
+    assert min(out["skipped"]) >= 3  # 180 ms = 3.6 periods
+    lags = [step - value for step, value in executed(robot)]
+    assert max(abs(x) for x in lags) <= 1, lags
+
+
+def test_a_killed_inference_process_stops_the_robot_in_the_next_period(lockstep):
+    def kill_at_6(robot):
+        if robot.step == 6:
+            proc = lockstep.inference_process
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.join(5)
+
+    robot = StepRobot(steps=20, on_act=kill_at_6)
+    out = lockstep.run_episode(robot, seed=0, latency_periods=1)
+    assert "the inference process exited (exit code -9)" in out["error"] and "stopped at step 6" in out["error"]
+    assert len(robot.log) == 7 and robot.log[-1][2] == "stop"  # the command after the kill is the safe hold
+    assert lockstep.inference_process is None
+    robot = StepRobot(steps=8)  # the next episode starts fresh processes
+    assert lockstep.run_episode(robot, seed=0, latency_periods=1)["error"] is None
+
+
+def test_realtime_kill_stops_the_robot_within_one_period():
+    dt = 0.1
+    with Runtime(StepPolicy(), realtime=True) as rt:
+        killed = []
+
+        def kill():
+            killed.append(time.monotonic())
+            os.kill(rt.inference_process.pid, signal.SIGKILL)
+
+        timer = threading.Timer(0.55, kill)
+        robot = StepRobot(steps=100, control_period=dt, realtime=True)
+        timer.start()
+        out = rt.run_episode(robot, seed=0, latency_ms=0.0)
+        timer.join()
+    assert "the inference process exited (exit code -9)" in out["error"]
+    after = [(t, kind) for _, t, kind, _ in robot.log if t >= killed[0]]
+    assert after[-1][1] == "stop" and len(after) <= 2  # at most the command already under way, then the hold
+    assert after[-1][0] - killed[0] < dt
+
+
+@pytest.mark.parametrize("realtime", [False, True])
+def test_a_hung_inference_process_stops_the_robot_after_the_timeout(realtime):
+    with Runtime(StepPolicy(hang_on_call=2), realtime=realtime) as rt:
+        robot = StepRobot(steps=60, control_period=0.05, realtime=realtime)
+        start = time.monotonic()
+        kw = dict(latency_ms=0.0) if realtime else dict(latency_periods=0)
+        out = rt.run_episode(robot, seed=0, inference_timeout_s=0.5, **kw)
+        elapsed = time.monotonic() - start
+        assert "did not answer within 0.5 s" in out["error"]
+        assert robot.log[-1][2] == "stop" and rt.inference_process is None
+    assert elapsed < 5.0
+    if not realtime:
+        assert executed(robot) == [(s, float(s)) for s in range(HA)]  # the first chunk, then the stop
+        assert len(robot.log) == HA + 1
+
+
+@pytest.mark.slow
+def test_lockstep_without_latency_reproduces_evaluate():
+    """Same seeds, same downsampling and noise streams (rotated with the scene): the runtime's
+    episodes are evaluation's."""
+    task = dataclasses.replace(get_task("pusht"), make_env=lambda scene=None, render_mode=None: PushTEnv(scene=scene, horizon=24),
+                               max_episode_steps=24)
+    seeds = [0, 1]
+    reference = evaluate(NoisyPushTPolicy(), task, "RSP", seeds, num_workers=1, progress=False)
+    with Runtime(NoisyPushTPolicy()) as rt:
+        got = []
+        for seed in seeds:
+            robot = SimRobot(task, "RSP", seed)
+            out = rt.run_episode(robot, seed, latency_periods=0)
+            got.append({key: out[key] for key in ("seed", "score", "success", "steps")})
+    assert got == reference
+
+
+def test_sim_robot_is_a_robot_with_a_simulated_clock_and_a_safe_hold():
+    robot = SimRobot("pusht", "original", seed=3)
+    assert isinstance(robot, Robot) and robot.control_period == pytest.approx(0.1)
+    frame = robot.reset()
+    assert frame.time == 0.0 and frame.pc.shape == (8, 3) and frame.state.shape == (9,)
+    agent = frame.state[:3].astype(np.float64)
+    robot.stop()  # Push T's safe hold: the agent's own position as the target
+    np.testing.assert_allclose(robot.log[-1][2], agent)
+    assert robot.observe().time == pytest.approx(0.1) and robot.result["steps"] == 1
+    assert robot.result["seed"] == 3
+
+
+def test_safe_command_of_velocity_actions_keeps_the_gripper():
+    from equibot.envs.mobile.base import ACTION_LAYOUT, STATE_LAYOUT
+
+    last = np.arange(1.0, 15.0)
+    hold = safe_command(ACTION_LAYOUT, "zero", last, np.zeros(STATE_LAYOUT.size), STATE_LAYOUT)
+    gripper = ACTION_LAYOUT.scalar_index()
+    np.testing.assert_array_equal(hold[gripper], last[gripper])
+    assert np.all(np.delete(hold, gripper) == 0) and len(gripper) == 2
+    assert np.all(safe_command(ACTION_LAYOUT, "zero", None, np.zeros(STATE_LAYOUT.size), STATE_LAYOUT) == 0)
+
+
+# ------------------------------------------------------------------------------------- the CLI
+@pytest.fixture(scope="module")
+def tiny_pusht_policy(tmp_path_factory):
+    from equibot.tasks import METHODS, build_policy
+
+    torch.manual_seed(0)
+    policy = build_policy(get_task("pusht"), METHODS["equibot"], down_dims=(16, 32), encoder_hidden_dim=8, encoder_latent_dim=8,
+                          num_inference_steps=2, pred_horizon=8, action_horizon=4)
+    return policy.save_pretrained(tmp_path_factory.mktemp("policy") / "tiny")
+
+
+def _deploy(args, tmp_path):
+    out = tmp_path / "deploy.json"
+    cmd = [sys.executable, "-m", "equibot.cli", "deploy", "--task", "pusht", "--episodes", "2", "--max-steps", "12",
+           "--threads", "1", "--out", str(out), *args]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    return proc.stdout, json.loads(out.read_text())
+
+
+@pytest.mark.slow
+def test_equibot_deploy_with_a_local_policy(tiny_pusht_policy, tmp_path):
+    stdout, record = _deploy(["--policy", str(tiny_pusht_policy), "--latency-periods", "2"], tmp_path)
+    assert re.search(r"episode 0 \(seed 0\): score \d\.\d{3}", stdout) and "episode 1 (seed 1)" in stdout
+    assert record["mode"] == "lockstep" and record["latency_periods"] == 2 and record["summary"]["n"] == 2
+    assert all(e["steps"] == 12 and e["skipped"] == [2] * e["chunks"] and e["error"] is None for e in record["episodes"])
+
+
+@pytest.mark.slow
+def test_equibot_deploy_through_equibot_serve(tiny_pusht_policy, tmp_path):
+    serve = subprocess.Popen([sys.executable, "-m", "equibot.cli", "serve", "--policy", str(tiny_pusht_policy), "--port", "0",
+                              "--duration", "120", "--threads", "1"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                             env=dict(os.environ, OMP_NUM_THREADS="1"))
+    try:
+        line = serve.stdout.readline()
+        address = re.search(r"on (tcp://127\.0\.0\.1:\d+)", line)
+        assert address, line + (serve.stderr.read() if serve.poll() is not None else "")
+        stdout, record = _deploy(["--server", address.group(1), "--latency-ms", "0"], tmp_path)
+        assert record["mode"] == "realtime" and record["server"] == address.group(1)
+        assert all(e["steps"] == 12 and e["chunks"] >= 2 and e["error"] is None for e in record["episodes"])
+        assert all(len(e["first_action_latency_s"]) == e["chunks"] for e in record["episodes"])
+    finally:
+        serve.send_signal(signal.SIGINT)
+        serve.wait(30)
+
+
+def test_equibot_deploy_refuses_bad_arguments(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "equibot.cli", "deploy", "--task", "pusht", "--policy", "x", "--server", "y"],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "exactly one" in proc.stderr and proc.stderr.count("\n") == 1
