@@ -57,6 +57,7 @@ from __future__ import annotations
 
 import math
 import multiprocessing as mp
+import os
 import queue as _queue
 import time
 from collections import deque
@@ -91,12 +92,23 @@ class _Request:
 # --------------------------------------------------------------------------------------------
 
 
+def _get(in_q: Any, parent: int) -> tuple:
+    """The next message, or ("quit",) once the process that started this one is gone."""
+    while True:
+        try:
+            return in_q.get(timeout=1.0)
+        except _queue.Empty:
+            if os.getppid() != parent:
+                return ("quit",)
+
+
 def _observation_main(in_q: Any, out_q: Any, segment: Callable[[Frame], np.ndarray] | None, realtime: bool) -> None:
     from ..evaluation.rollout import episode_streams, subsample_cloud
 
+    parent = os.getppid()
     episode, rng, num_points = None, None, None
     while True:
-        messages = [in_q.get()]
+        messages = [_get(in_q, parent)]
         if realtime:  # take everything waiting; of consecutive frames only the newest is processed
             while True:
                 try:
@@ -268,8 +280,9 @@ def _inference_main(source: dict[str, Any], in_q: Any, out_q: Any, realtime: boo
             pending = msg
         return True
 
+    parent = os.getppid()
     while True:
-        if not handle(in_q.get()):
+        if not handle(_get(in_q, parent)):
             return
         if pending is None or pending[1] != episode or newest is None:
             continue
