@@ -22,8 +22,9 @@
   subsample_cloud` with :func:`~equibot.evaluation.rollout.episode_streams`). In real time it
   processes only the newest frame it has; in lockstep every frame, in order.
 * The **inference process** keeps the observation history — every frame it receives, padded with
-  the first at an episode's start — and answers each request with a chunk ``[Hp, A]`` and the time
-  of the newest frame it saw (``observed_at``). It runs a local policy (a checkpoint directory or a
+  the first at an episode's start — and answers each request (which names the frame the executor
+  has just sent) with a chunk ``[Hp, A]`` predicted from that frame's window (lockstep) or from the
+  newest frame it has, at least that one (real time), and that frame's time (``observed_at``). It runs a local policy (a checkpoint directory or a
   policy object) or forwards to ``equibot serve`` through a
   :class:`~equibot.deploy.client.PolicyClient` (the frames in between predictions go as
   ``observe`` requests, so the server's window is the same). A local policy draws its diffusion
@@ -48,8 +49,8 @@ Two clocks:
 * **real time** (``latency_ms=X``): the executor ticks every ``dt`` on :func:`time.monotonic`, the
   robot's frames carry that clock, and the inference process releases each chunk no earlier than
   ``X`` ms after the observation it was predicted from (``X = 0``: as soon as it is computed). A
-  chunk is accepted at the first tick after it arrives, ``ready_at`` that tick (the execution time
-  of its first action, as the paper measures). ``replan_at`` follows the last measured latency
+  chunk is accepted at the first tick after it arrives, ``ready_at`` that tick's scheduled time
+  (the execution time of its first action, as the paper measures). ``replan_at`` follows the last measured latency
   (``ceil(latency / dt)``, at most ``Ha − 1``) unless given.
 """
 
@@ -255,17 +256,17 @@ def _inference_main(source: dict[str, Any], in_q: Any, out_q: Any, realtime: boo
         return
     out_q.put(("ready", backend.info))
 
-    episode, newest, predicted_up_to = None, None, -math.inf
+    episode, newest = None, None
     held: deque[Frame] = deque()  # lockstep: frames after the requested one wait here
     pending: tuple | None = None  # ("predict", episode, rid, frame_time, latency_s)
 
     def handle(msg: tuple) -> bool:
-        nonlocal episode, newest, predicted_up_to, pending
+        nonlocal episode, newest, pending
         kind = msg[0]
         if kind == "quit":
             return False
         if kind == "episode":
-            episode, newest, predicted_up_to = msg[1], None, -math.inf
+            episode, newest = msg[1], None
             held.clear()
             backend.episode(msg[2])
             if pending is not None and pending[1] < episode:
@@ -287,21 +288,21 @@ def _inference_main(source: dict[str, Any], in_q: Any, out_q: Any, realtime: boo
         if pending is None or pending[1] != episode or newest is None:
             continue
         _, ep, rid, frame_time, latency_s = pending
-        if frame_time is not None:  # lockstep: predict from exactly the requested frame
-            if newest < frame_time:
-                continue
+        if newest < frame_time:  # the requested frame (or a newer one) has not come through yet
+            continue
+        if not realtime:  # lockstep: predict from exactly the requested frame
             while held and held[0].time <= frame_time:
                 backend.observe(held.popleft())
-        else:  # real time: the newest frame there is, newer than the last prediction's
+        else:  # real time: from the newest frame there is
             while True:
                 try:
                     if not handle(in_q.get_nowait()):
                         return
                 except _queue.Empty:
                     break
-            if pending is None or pending[1] != episode or newest is None or newest <= predicted_up_to:
+            if pending is None or pending[1] != episode:
                 continue
-        observed_at = newest if frame_time is None else frame_time
+        observed_at = frame_time if not realtime else newest
         start = time.perf_counter()
         try:
             chunk = backend.predict()
@@ -314,9 +315,8 @@ def _inference_main(source: dict[str, Any], in_q: Any, out_q: Any, realtime: boo
             delay = observed_at + latency_s - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
-        predicted_up_to = observed_at
         pending = None
-        out_q.put(("chunk", ep, rid, chunk, observed_at, inference_s))
+        out_q.put(("chunk", ep, rid, chunk, observed_at, inference_s, time.monotonic()))
 
 
 # --------------------------------------------------------------------------------------------
@@ -443,6 +443,8 @@ class Runtime:
         or at a failure. Returns ``{"seed", "steps", "chunks", "skipped": [per chunk], "late_chunks",
         "held": safe-hold commands, "latency_s": [per chunk, ready_at − observed_at],
         "first_action_latency_s": [per chunk, real time: observation to its first action],
+        "computed_latency_s": [per chunk, real time: observation to the chunk leaving the inference
+        process],
         "overruns": periods the loop ran late, "error": None or what stopped the robot, ...}`` plus
         ``robot.result`` when the robot has one (the simulated tasks: score, success).
         """
@@ -481,7 +483,7 @@ class Runtime:
         out: dict[str, Any] = {"seed": int(seed), "mode": "realtime" if self.realtime else "lockstep",
                                "latency_periods": latency_periods, "latency_ms": latency_ms, "latency_rule": bool(latency_rule),
                                "replan_at": int(replan_at), "steps": 0, "held": 0, "latency_s": [],
-                               "first_action_latency_s": [], "overruns": 0, "error": None}
+                               "first_action_latency_s": [], "computed_latency_s": [], "overruns": 0, "error": None}
         state = _EpisodeState(episode, ctl)
         try:
             if self.realtime:
@@ -541,12 +543,14 @@ class Runtime:
         st.request = None
         if msg[0] == "error":
             return f"the inference process could not predict: {msg[3]}"
-        _, _, _, chunk, observed_at, _ = msg
+        _, _, _, chunk, observed_at, _, sent_at = msg
         try:
             st.ctl.accept_chunk(chunk, observed_at=observed_at, ready_at=now)
         except ValueError as e:
             return f"refused the policy's chunk: {e}"
         out["latency_s"].append(now - observed_at)
+        if self.realtime:
+            out["computed_latency_s"].append(sent_at - observed_at)
         st.fresh_observed_at = observed_at
         return None
 
@@ -599,10 +603,10 @@ class Runtime:
             reason = self._failure(st, timeout_s, None)
             if reason:
                 return self._fail(robot, out, reason, step)
-            now = time.monotonic()
-            if now < next_tick:
-                _wait_any(sentinels, timeout=next_tick - now)  # returns early if a process dies
+            if time.monotonic() < next_tick:
+                _wait_any(sentinels, timeout=max(0.0, next_tick - time.monotonic()))  # returns early if a process dies
                 continue
+            now = next_tick  # the tick's scheduled time: a few ms of scheduling jitter must not skip an action
             frame = robot.observe()
             self._send_frame(st, frame)
             if st.request is not None:
@@ -618,7 +622,7 @@ class Runtime:
                     if reason:
                         return self._fail(robot, out, reason, step)
             if st.request is None and st.ctl.needs_chunk():
-                self._request(st, None, latency_s, step)
+                self._request(st, frame.time, latency_s, step)
             self._execute(robot, st, out, now)
             step += 1
             next_tick += dt
