@@ -229,3 +229,23 @@ def test_equibot_deploy_refuses_bad_arguments(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "equibot.cli", "deploy", "--task", "pusht", "--policy", "x", "--server", "y"],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "exactly one" in proc.stderr and proc.stderr.count("\n") == 1
+
+
+@pytest.mark.slow
+def test_the_latency_experiment_script_runs_on_a_tiny_policy(tiny_pusht_policy, tmp_path):
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "experiments" / "deploy" / "run_latency.py"
+    out = tmp_path / "results.json"
+    proc = subprocess.run([sys.executable, str(script), "--policy", f"pusht:equibot={tiny_pusht_policy}", "--episodes", "2",
+                           "--max-steps", "8", "--latencies", "0", "1", "--setups", "original", "RSP", "--e2e-steps", "12",
+                           "--out", str(out)], capture_output=True, text=True, timeout=300, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    results = json.loads(out.read_text())
+    for setup in ("original", "RSP"):
+        for k in (0, 1):
+            cell = results["pusht"]["equibot"][setup][f"latency_{k}"]
+            assert set(cell) == {"rule", "no_rule"}
+            assert all(set(c) == {"mean", "std", "success_rate", "n"} and c["n"] == 2 for c in cell.values())
+    e2e = json.loads((tmp_path / "e2e_latency.json").read_text())["policies"]["pusht:equibot"]
+    assert e2e["first_action_ms"]["n"] >= 1 and e2e["computed_ms"]["p50"] > 0
