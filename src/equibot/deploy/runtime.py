@@ -468,7 +468,7 @@ class Runtime:
         ha = info["action_horizon"]
         if not self.realtime and replan_at is None and latency_periods >= ha:
             raise ValueError(f"latency_periods ({latency_periods}) must be below the action horizon Ha={ha}: the robot "
-                             "would run out of actions before every chunk; pass replan_at to hold instead")
+                             "would run out of actions before every chunk; pass replan_at (equibot deploy --replan-at) to hold instead")
         fixed_replan = replan_at is not None
         if replan_at is None:
             replan_at = 0 if self.realtime else latency_periods
