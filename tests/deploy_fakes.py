@@ -79,8 +79,9 @@ class StepRobot:
 
 
 class NoisyPushTPolicy:
-    """Push T: targets a point between the block and the goal plus 40 px of the given noise (uses
-    ``initial_noise``, so the runtime must draw it exactly as evaluation does)."""
+    """Push T: targets the block (nudged towards the goal and the window's oldest agent position)
+    plus 40 px of the given noise, so it pushes the block about; it uses ``initial_noise``, so the
+    runtime must draw the noise exactly as evaluation does."""
 
     def __init__(self):
         from equibot.envs.pusht import PUSHT_ACTION_LAYOUT, PUSHT_STATE_LAYOUT
@@ -92,4 +93,4 @@ class NoisyPushTPolicy:
         block = obs["pc"][:, -1].double().mean(1, keepdim=True)  # [B, 1, 3]
         goal = obs["state"][:, -1:, 3:6].double()
         old = obs["state"][:, :1, 0:3].double()  # the window's oldest agent position: history matters
-        return block + 0.3 * (goal - block) + 0.1 * old + 40.0 * initial_noise.double()
+        return block + 0.1 * (goal - block) + 0.05 * (old - block) + 40.0 * initial_noise.double()

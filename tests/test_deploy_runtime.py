@@ -63,6 +63,28 @@ def test_safe_hold_while_no_chunk_is_ready(lockstep):
     assert out["held"] == 6 and executed(robot)[:4] == [(2, 2.0), (3, 3.0), (4, 4.0), (5, 5.0)]
 
 
+class LateRequests(Runtime):
+    """Delivers each predict request only after the next frame has reached the inference process,
+    as a busy machine may deliver messages from two processes out of order."""
+
+    def _request(self, st, frame_time, latency_s, due_step):
+        self._late = (st, frame_time, latency_s, due_step)
+
+    def _send_frame(self, st, frame):
+        super()._send_frame(st, frame)
+        late, self._late = getattr(self, "_late", None), None
+        if late is not None:
+            time.sleep(0.2)  # the frame goes through the observation process meanwhile
+            super()._request(*late)
+
+
+def test_lockstep_predicts_from_the_requested_frame_when_a_newer_one_arrived_first():
+    with LateRequests(StepPolicy()) as rt:
+        robot = StepRobot(steps=13)
+        out = rt.run_episode(robot, seed=0, latency_periods=1)
+    assert executed(robot) == [(s, float(s)) for s in range(1, 13)] and out["skipped"] == [1] * out["chunks"]
+
+
 def test_latency_periods_must_leave_actions(lockstep):
     with pytest.raises(ValueError, match="below the action horizon"):
         lockstep.run_episode(StepRobot(), latency_periods=HA)
@@ -139,21 +161,33 @@ def test_a_hung_inference_process_stops_the_robot_after_the_timeout(realtime):
         assert len(robot.log) == HA + 1
 
 
+class RecordingNoisyPolicy(NoisyPushTPolicy):
+    def __init__(self):
+        super().__init__()
+        self.chunks = []
+
+    def predict_action_chunk(self, obs, initial_noise=None):
+        out = super().predict_action_chunk(obs, initial_noise)
+        self.chunks.append(out[0].numpy().copy())
+        return out
+
+
 @pytest.mark.slow
 def test_lockstep_without_latency_reproduces_evaluate():
     """Same seeds, same downsampling and noise streams (rotated with the scene): the runtime's
-    episodes are evaluation's."""
+    episodes are evaluation's, command for command."""
     task = dataclasses.replace(get_task("pusht"), make_env=lambda scene=None, render_mode=None: PushTEnv(scene=scene, horizon=24),
                                max_episode_steps=24)
-    seeds = [0, 1]
-    reference = evaluate(NoisyPushTPolicy(), task, "RSP", seeds, num_workers=1, progress=False)
     with Runtime(NoisyPushTPolicy()) as rt:
-        got = []
-        for seed in seeds:
+        for seed in (0, 1):
+            policy = RecordingNoisyPolicy()
+            reference = evaluate(policy, task, "RSP", [seed], num_workers=1, progress=False)[0]
             robot = SimRobot(task, "RSP", seed)
             out = rt.run_episode(robot, seed, latency_periods=0)
-            got.append({key: out[key] for key in ("seed", "score", "success", "steps")})
-    assert got == reference
+            assert {key: out[key] for key in ("seed", "score", "success", "steps")} == reference
+            commands = np.array([command for _, _, command in robot.log])
+            expected = np.concatenate([c[: policy.config.action_horizon] for c in policy.chunks])[: reference["steps"]]
+            np.testing.assert_array_equal(commands, expected)
 
 
 def test_sim_robot_is_a_robot_with_a_simulated_clock_and_a_safe_hold():
