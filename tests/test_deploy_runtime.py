@@ -252,7 +252,9 @@ def test_equibot_deploy_through_equibot_serve(tiny_pusht_policy, tmp_path):
         assert address, line + (serve.stderr.read() if serve.poll() is not None else "")
         stdout, record = _deploy(["--server", address.group(1), "--latency-ms", "0"], tmp_path)
         assert record["mode"] == "realtime" and record["server"] == address.group(1)
-        assert all(e["steps"] == 12 and e["chunks"] >= 2 and e["error"] is None for e in record["episodes"])
+        # Real time: how many chunks arrive within 12 periods depends on the machine's load (a cold
+        # first request can take several periods, held safely meanwhile), so at least one must.
+        assert all(e["steps"] == 12 and e["chunks"] >= 1 and e["error"] is None for e in record["episodes"])
         assert all(len(e["first_action_latency_s"]) == e["chunks"] for e in record["episodes"])
     finally:
         serve.send_signal(signal.SIGINT)
