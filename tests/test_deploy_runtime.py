@@ -148,14 +148,17 @@ def test_realtime_kill_stops_the_robot_within_one_period():
 @pytest.mark.parametrize("realtime", [False, True])
 def test_a_hung_inference_process_stops_the_robot_after_the_timeout(realtime):
     with Runtime(StepPolicy(hang_on_call=2), realtime=realtime) as rt:
-        robot = StepRobot(steps=60, control_period=0.05, realtime=realtime)
+        # 2 s: long enough that a spawned process on a loaded machine answers its first request
+        # (0.5 s was not, in a clean-clone run beside the demonstrator checks), short against the
+        # 60 s hang and the 4.5 s episode
+        robot = StepRobot(steps=90, control_period=0.05, realtime=realtime)
         start = time.monotonic()
         kw = dict(latency_ms=0.0) if realtime else dict(latency_periods=0)
-        out = rt.run_episode(robot, seed=0, inference_timeout_s=0.5, **kw)
+        out = rt.run_episode(robot, seed=0, inference_timeout_s=2.0, **kw)
         elapsed = time.monotonic() - start
-        assert "did not answer within 0.5 s" in out["error"]
+        assert "did not answer within 2.0 s" in out["error"], out["error"]
         assert robot.log[-1][2] == "stop" and rt.inference_process is None
-    assert elapsed < 5.0
+    assert elapsed < 10.0
     if not realtime:
         assert executed(robot) == [(s, float(s)) for s in range(HA)]  # the first chunk, then the stop
         assert len(robot.log) == HA + 1
