@@ -4,9 +4,9 @@ Synthetic reference checkpoints are built two ways: at full size from the key li
 (``tests/data/reference/reference-checkpoint-keys-*.tsv``: every key, shape and dtype), and small,
 from the state dict of a small freshly initialised model (our modules carry the reference's names).
 The function checks re-state the reference's forward pass (``EquiBotPolicy.forward`` /
-``EquiBotAgent.update`` / ``DPPolicy.forward`` of yjy0625/equibot, §4.3-4.9 of the reference
-description) from the raw observation, in the reference's channel order, and compare it with the
-imported policy.
+``EquiBotAgent.update`` / ``DPPolicy.forward`` of yjy0625/equibot) from the raw observation, in
+the reference's channel order, and compare it with the imported policy;
+``tests/test_reference_fixtures.py`` checks against the authors' code itself.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Import policies trained with the authors' reference code (``yjy0625/equibot``).
 
-A reference checkpoint is a ``torch.save`` dict (§4.8 of the reference description)::
+A reference checkpoint is the ``torch.save`` dict that the authors' ``save_snapshot`` writes::
 
     actor             policy state_dict (with ``nets.*`` / ``*_handle.*`` aliases) - not used
     ema_model         the EMA weights {``encoder.*``, ``noise_pred_net.*``} - what inference uses
@@ -36,7 +36,7 @@ The action channels already agree: vectors [e0_lin, e0_ang, e1_lin, e1_ang, ...]
 the U-Net. The Diffusion Policy weights need no change: the reference's global cond per frame is
 [PointNet feature (h), normalised state (13E, eef-major = our layout order)], as in ours.
 
-EquiBot normalisation (reference §4.3-4.4)
+EquiBot normalisation (the reference's ``EquiBotAgent``)
 ------------------------------------------
 The reference normalises with ``n(x) = (x - min)/(max - min + 1e-12)``. Let ``d`` be the (isotropic)
 denominator of ``state_normalizer`` (min 0, max = v_max, the largest linear-velocity coordinate),
@@ -63,7 +63,7 @@ frame:
 The output side inverts the same maps; the only difference is the reference's ``unnormalize``,
 ``x·(max - min) + min`` without the 1e-12, i.e. a difference of at most 1e-12·|x|.
 
-Diffusion Policy normalisation (reference §4.9)
+Diffusion Policy normalisation (the reference's ``DPAgent``)
 -----------------------------------------------
 Per-dimension min-max to [0, 1] for the cloud (per axis), the state (13E) and the action (7E):
 ``Normalizer(offset=min, scale=max - min + 1e-12)``, reproduced exactly - including dimensions that
