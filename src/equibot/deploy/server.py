@@ -167,12 +167,10 @@ class PolicyService:
 
     def _sampled_frame(self, request: dict[str, Any], session: _Session) -> Frame:
         """The request's checked frame with ``num_points`` points (the session's generator picks them)."""
+        from ..evaluation.rollout import subsample_cloud
+
         frame = self._frame(request, session)
-        n = frame.pc.shape[0]
-        if n != self.num_points:
-            idx = session.rng.choice(n, size=self.num_points, replace=n < self.num_points)
-            frame = Frame(frame.time, frame.pc[idx], frame.state)
-        return frame
+        return Frame(frame.time, subsample_cloud(frame.pc, self.num_points, session.rng), frame.state)
 
     def _observe(self, name: str, request: dict[str, Any]) -> dict[str, Any]:
         session = self._session(name)

@@ -49,7 +49,8 @@ from .alignment import AlignmentConfig, SimilarityFit, robust_similarity
 from .hand_to_eef import GripperConfig, eef_frame, gripper_command, gripper_opening
 from .perception import HandDetector, ObjectSegmenter, PrecomputedKeypoints, make_segmenter
 from .recording import BONES, Recording, RecordingError, is_recording
-from .resample import downsample_cloud, resample_times, resample_track, smooth_track, velocities
+from ..evaluation.rollout import subsample_cloud
+from .resample import resample_times, resample_track, smooth_track, velocities
 
 __all__ = [
     "TASK_CONTROL_HZ",
@@ -319,7 +320,7 @@ def process_recording(rec: Recording | str | os.PathLike, state_layout: Layout, 
     for k in range(K):
         src = k if len(pcs[k]) else min(have, key=lambda j: abs(j - k))
         borrowed += int(src != k)
-        out_pc[k] = downsample_cloud(pcs[src], num_points, rng)
+        out_pc[k] = subsample_cloud(pcs[src], num_points, rng)
     # Layouts.
     g = rec.gravity
     state = np.concatenate([np.concatenate([p_k[:, e], r_k[:, e, :, 0], r_k[:, e, :, 2], np.broadcast_to(g, (K, 3)),

@@ -10,7 +10,6 @@ control rate); here the target rate is the task's control rate (5 Hz for the mob
 * :func:`velocities`: world-frame linear velocity ``(p[k+1] - p[k]) · hz`` and angular velocity
   ``log(R[k+1] R[k]^T) · hz`` (axis · rate, as the mobile envs integrate ``R <- exp(w dt) R``); the
   last sample's velocities are 0 (the demonstration ends at rest);
-* :func:`downsample_cloud`: a random subset of ``n`` points (with replacement only when fewer).
 """
 
 from __future__ import annotations
@@ -19,7 +18,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter1d
 from scipy.spatial.transform import Rotation, Slerp
 
-__all__ = ["smooth_track", "resample_times", "resample_track", "velocities", "downsample_cloud", "orthonormalize"]
+__all__ = ["smooth_track", "resample_times", "resample_track", "velocities", "orthonormalize"]
 
 
 def orthonormalize(R: np.ndarray) -> np.ndarray:
@@ -70,9 +69,3 @@ def velocities(pos: np.ndarray, rot: np.ndarray, hz: float) -> tuple[np.ndarray,
     rel = rot[1:] @ np.swapaxes(rot[:-1], -1, -2)
     ang[:-1] = Rotation.from_matrix(rel.reshape(-1, 3, 3)).as_rotvec().reshape(rel.shape[:-2] + (3,)) * hz
     return lin, ang
-
-
-def downsample_cloud(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
-    """[M, 3] (M >= 1) -> [n, 3] random points (without replacement when M >= n)."""
-    idx = rng.choice(len(points), n, replace=len(points) < n)
-    return points[idx]
