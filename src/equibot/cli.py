@@ -537,7 +537,7 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("train", help="train a policy (task x method preset) into a run directory",
                        formatter_class=argparse.RawDescriptionHelpFormatter, description=TRAIN_DEFAULTS)
     t.add_argument("--task", required=True, choices=task_names())
-    t.add_argument("--method", required=True, choices=sorted(METHODS), help="equibot, dp or dp_aug")
+    t.add_argument("--method", required=True, choices=sorted(METHODS), help="the method (tasks.METHODS): " + ", ".join(sorted(METHODS)))
     t.add_argument("--data", required=True, help="episode store made by `equibot demos`")
     t.add_argument("--run", required=True, help="run directory (config, metrics.jsonl, checkpoints)")
     t.add_argument("--seed", type=int, default=None,

@@ -6,7 +6,9 @@ layouts, OOD geometry) and the method side (policies, trainer, evaluation), so a
 registering one spec; no policy, trainer or evaluation code changes.
 
 Methods are presets too (:data:`METHODS`): ``equibot`` (EquiBotPolicy), ``dp`` (DiffusionPolicy)
-and ``dp_aug`` (DiffusionPolicy trained with SIM(3) data augmentation through the layouts).
+and ``dp_aug`` (DiffusionPolicy trained with SIM(3) data augmentation through the layouts). A new
+method is one :class:`MethodSpec`: a registered policy type (:func:`equibot.policies.base.register_policy`),
+its preset, config overrides and whether the data are augmented.
 """
 
 from __future__ import annotations
@@ -68,12 +70,26 @@ class TaskSpec:
 
 @dataclass(frozen=True)
 class MethodSpec:
-    """A method: which policy class, which policy preset, and whether to augment the data."""
+    """A method: which policy type, which preset, and whether to augment the data.
+
+    Attributes:
+        name: registry key (``equibot train --method NAME``).
+        policy: a registered policy type (``equibot.policies.POLICY_TYPES``: "equibot", "dp", ...).
+        preset: the policy config preset.
+        augment: train on DP+Aug's SIM(3)-augmented windows.
+        config: config fields fixed by the method (e.g. an ablation's switch), applied after the
+            task's CPU settings.
+        task_overrides: which entry of :attr:`TaskSpec.policy_overrides` the method takes the
+            task's CPU settings from (default: its policy type's, else ``"dp"``'s for
+            non-equivariant and ``"equibot"``'s for equivariant families, as the method states).
+    """
 
     name: str
-    policy: str  # "equibot" or "dp"
+    policy: str
     preset: str = "cpu"
     augment: bool = False
+    config: dict[str, Any] = field(default_factory=dict)
+    task_overrides: str | None = None
 
 
 METHODS: dict[str, MethodSpec] = {
@@ -113,14 +129,16 @@ def task_names() -> list[str]:
 
 def build_policy(task: TaskSpec, method: MethodSpec, **overrides: Any):
     """The policy for a task x method: the method's preset with the task's layouts and CPU settings."""
-    from .policies import DiffusionPolicy, DiffusionPolicyConfig, EquiBotConfig, EquiBotPolicy
+    from .policies import POLICY_TYPES
 
+    if method.policy not in POLICY_TYPES:
+        raise ValueError(f"method {method.name!r} names an unknown policy type {method.policy!r}; known: {sorted(POLICY_TYPES)}")
+    policy_cls = POLICY_TYPES[method.policy]
     kw: dict[str, Any] = dict(state_layout=task.state_layout, action_layout=task.action_layout, num_points=task.num_points)
-    kw.update(task.policy_overrides.get(method.policy, {}))
+    kw.update(task.policy_overrides.get(method.task_overrides or method.policy, {}))
+    kw.update(method.config)
     kw.update(overrides)
-    if method.policy == "equibot":
-        return EquiBotPolicy(EquiBotConfig.preset(method.preset, **kw))
-    return DiffusionPolicy(DiffusionPolicyConfig.preset(method.preset, **kw))
+    return policy_cls(policy_cls.config_class.preset(method.preset, **kw))
 
 
 # ---------------------------------------------------------------------------------------------
