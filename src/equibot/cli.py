@@ -506,6 +506,54 @@ def cmd_deploy(a: argparse.Namespace) -> None:
         sys.exit(1)
 
 
+# ------------------------------------------------------------------------------------- data
+DATA_CONVERT_HELP = """\
+Convert demonstrations between other projects' formats and this project's episode store
+(docs/data-formats.md has every field mapping and what is lost).
+
+  --from dp-zarr         Diffusion Policy's Push T replay buffer (pusht_cchi_v7_replay.zarr, or .zarr.zip)
+                         -> a pusht store; clouds are the T's outline corners from the block pose
+  --from robomimic-hdf5  robomimic dataset with depth images, camera_info and a segmentation
+                         -> a can or square store (task read from env_args)
+  --from lerobot         LeRobotDataset v3.0 directory with observation.pointcloud [N, 3],
+                         observation.state and action -> a store (give --task unless equibot wrote it)
+  --to lerobot           a store -> a LeRobotDataset v3.0 directory (pointcloud as observation.pointcloud)
+
+Examples:
+  equibot data convert pusht_cchi_v7_replay.zarr data/pusht_dp.zarr --from dp-zarr
+  equibot data convert can_ph_depth.hdf5 data/can.zarr --from robomimic-hdf5 --segment-ids 3 7
+  equibot data convert data/pusht.zarr exports/pusht_lerobot --to lerobot
+  equibot data convert exports/pusht_lerobot data/pusht_back.zarr --from lerobot
+
+The output is written all or nothing: an existing OUT is refused unless --overwrite, and a failed or
+interrupted conversion leaves nothing behind. h5py (robomimic) and pyarrow + pandas (LeRobot) are
+optional: pip install 'equibot[robomimic-data]' or 'equibot[lerobot]'."""
+
+
+def cmd_data(a: argparse.Namespace) -> None:
+    """`equibot data convert` (docs/data-formats.md)."""
+    from .data import convert as conv
+
+    if (a.src_format == "store") == (a.dst_format == "store"):
+        raise ValueError("give exactly one of --from FORMAT (into an episode store) or --to FORMAT (out of one); "
+                         f"--from reads {list(conv.INPUT_FORMATS)}, --to writes {list(conv.OUTPUT_FORMATS)}")
+    common = dict(overwrite=a.overwrite, progress=not a.quiet)
+    try:
+        if a.dst_format == "lerobot":
+            info = conv.export_lerobot(a.src, a.out, fps=a.fps, task_text=a.task_text, robot_type=a.robot_type, **common)
+        elif a.src_format == "dp-zarr":
+            info = conv.convert_dp_zarr(a.src, a.out, task=a.task or "pusht", max_episodes=a.max_episodes, **common)
+        elif a.src_format == "robomimic-hdf5":
+            info = conv.convert_robomimic_hdf5(a.src, a.out, task=a.task, camera=a.camera, segment_ids=a.segment_ids,
+                                               filter_key=a.filter_key, seed=a.seed, max_episodes=a.max_episodes, **common)
+        else:
+            info = conv.import_lerobot(a.src, a.out, task=a.task, **common)
+    except KeyboardInterrupt as e:
+        e.hint = f"Nothing was written at {a.out}; run the command again to convert."
+        raise
+    print(f"{info['out']}: {info['episodes']} episodes, {info['frames']} frames (from {a.src})")
+
+
 # ------------------------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
     from .tasks import METHODS, task_names
@@ -677,6 +725,35 @@ def build_parser() -> argparse.ArgumentParser:
     dp.add_argument("--threads", type=int, default=None, help="torch threads for inference (default: torch's)")
     dp.add_argument("--out", default=None, help="results JSON (default runs/deploy/<task>_<setup>.json)")
     dp.set_defaults(func=cmd_deploy)
+
+    da = sub.add_parser("data", help="convert datasets: Diffusion Policy zarr, robomimic HDF5, LeRobotDataset (docs/data-formats.md)")
+    das = da.add_subparsers(dest="data_command", required=True)
+    dc = das.add_parser("convert", help="convert demonstrations into or out of an episode store",
+                        formatter_class=argparse.RawDescriptionHelpFormatter, description=DATA_CONVERT_HELP)
+    dc.add_argument("src", help="the source: a file or directory in the --from format (an episode store with --to)")
+    dc.add_argument("out", help="the output path (an episode store .zarr directory, or the --to format's directory)")
+    dc.add_argument("--from", dest="src_format", default="store", choices=["store", "dp-zarr", "robomimic-hdf5", "lerobot"],
+                    help="format of SRC (default store: this project's episode store, used with --to)")
+    dc.add_argument("--to", dest="dst_format", default="store", choices=["store", "lerobot"],
+                    help="format of OUT (default store)")
+    dc.add_argument("--task", default=None, choices=task_names(),
+                    help="the task whose layouts the data fill (dp-zarr: pusht; robomimic: read from the file; "
+                         "lerobot: needed unless equibot wrote the dataset)")
+    dc.add_argument("--overwrite", action="store_true", help="replace an existing OUT (after the conversion succeeds)")
+    dc.add_argument("--max-episodes", type=int, default=None, metavar="K", help="convert the first K episodes only")
+    dc.add_argument("--quiet", action="store_true", help="no progress bar")
+    rg = dc.add_argument_group("robomimic-hdf5")
+    rg.add_argument("--camera", default="agentview", help="the depth camera whose pixels become the cloud (default agentview)")
+    rg.add_argument("--segment-ids", type=int, nargs="+", default=None, metavar="ID",
+                    help="instance ids in obs/<camera>_segmentation_instance of the objects, one cloud group each "
+                         "(default: a boolean obs/<camera>_mask)")
+    rg.add_argument("--filter-key", default=None, help="convert only the demos of this mask/<key> split (e.g. train)")
+    rg.add_argument("--seed", type=int, default=0, help="seeds the resampling of each cloud to the task's N points")
+    lg = dc.add_argument_group("--to lerobot")
+    lg.add_argument("--fps", type=float, default=None, help="frames per second (default: the task's control rate)")
+    lg.add_argument("--task-text", default=None, help="the episodes' natural-language task (default: the task name)")
+    lg.add_argument("--robot-type", default=None, help="info.json robot_type (default none)")
+    da.set_defaults(func=cmd_data)
     return p
 
 
