@@ -141,6 +141,7 @@ def export_lerobot(store_path: str | os.PathLike, out: str | os.PathLike, fps: f
         fps = TASK_FPS[task]
     if not fps or fps <= 0:
         raise ConversionError(f"--fps must be positive, got {fps}")
+    fps = int(fps) if float(fps).is_integer() else float(fps)  # LeRobot writes an integer fps
     text = task_text or str(task or "equibot episodes")
     extras = store.extra_keys
     for k, (shape, _) in extras.items():
