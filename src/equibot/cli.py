@@ -521,13 +521,32 @@ Convert demonstrations between other projects' formats and this project's episod
 
 Examples:
   equibot data convert pusht_cchi_v7_replay.zarr data/pusht_dp.zarr --from dp-zarr
-  equibot data convert can_ph_depth.hdf5 data/can.zarr --from robomimic-hdf5 --segment-ids 3 7
+  equibot data convert can_ph_depth.hdf5 data/can.zarr --from robomimic-hdf5 \\
+      --segmentation element --segment-ids 124,125 21-38   # Can's geoms, then bin2's (robosuite 1.5.1)
   equibot data convert data/pusht.zarr exports/pusht_lerobot --to lerobot
   equibot data convert exports/pusht_lerobot data/pusht_back.zarr --from lerobot
 
 The output is written all or nothing: an existing OUT is refused unless --overwrite, and a failed or
 interrupted conversion leaves nothing behind. h5py (robomimic) and pyarrow + pandas (LeRobot) are
 optional: pip install 'equibot[robomimic-data]' or 'equibot[lerobot]'."""
+
+
+def _segment_groups(values: list[str] | None) -> list[list[int]] | None:
+    """``["3", "124,125", "21-24"]`` -> ``[[3], [124, 125], [21, 22, 23, 24]]``."""
+    if values is None:
+        return None
+    groups = []
+    try:
+        for v in values:
+            ids: list[int] = []
+            for part in (p.strip() for p in v.split(",") if p.strip()):
+                lo, _, hi = part.partition("-") if not part.startswith("-") else (part, "", "")
+                ids += list(range(int(lo), int(hi) + 1)) if hi else [int(lo)]
+            groups.append(ids)
+    except ValueError:
+        raise ValueError(f"--segment-ids {' '.join(values)}: give integer ids; a group's ids separated by commas, "
+                         "ranges as A-B (e.g. 124,125 21-38)") from None
+    return groups
 
 
 def cmd_data(a: argparse.Namespace) -> None:
@@ -544,7 +563,8 @@ def cmd_data(a: argparse.Namespace) -> None:
         elif a.src_format == "dp-zarr":
             info = conv.convert_dp_zarr(a.src, a.out, task=a.task or "pusht", max_episodes=a.max_episodes, **common)
         elif a.src_format == "robomimic-hdf5":
-            info = conv.convert_robomimic_hdf5(a.src, a.out, task=a.task, camera=a.camera, segment_ids=a.segment_ids,
+            info = conv.convert_robomimic_hdf5(a.src, a.out, task=a.task, camera=a.camera,
+                                               segment_ids=_segment_groups(a.segment_ids), segmentation=a.segmentation,
                                                filter_key=a.filter_key, seed=a.seed, max_episodes=a.max_episodes, **common)
         else:
             info = conv.import_lerobot(a.src, a.out, task=a.task, **common)
@@ -744,9 +764,11 @@ def build_parser() -> argparse.ArgumentParser:
     dc.add_argument("--quiet", action="store_true", help="no progress bar")
     rg = dc.add_argument_group("robomimic-hdf5")
     rg.add_argument("--camera", default="agentview", help="the depth camera whose pixels become the cloud (default agentview)")
-    rg.add_argument("--segment-ids", type=int, nargs="+", default=None, metavar="ID",
-                    help="instance ids in obs/<camera>_segmentation_instance of the objects, one cloud group each "
-                         "(default: a boolean obs/<camera>_mask)")
+    rg.add_argument("--segment-ids", nargs="+", default=None, metavar="IDS",
+                    help="the objects' ids in obs/<camera>_segmentation_<kind>, one cloud group per argument (an id "
+                         "or comma-separated ids and A-B ranges, e.g. 124,125 21-38); default: a boolean obs/<camera>_mask")
+    rg.add_argument("--segmentation", default="instance", choices=["instance", "element", "class"],
+                    help="which robosuite segmentation the ids refer to (default instance; element = MuJoCo geom ids)")
     rg.add_argument("--filter-key", default=None, help="convert only the demos of this mask/<key> split (e.g. train)")
     rg.add_argument("--seed", type=int, default=0, help="seeds the resampling of each cloud to the task's N points")
     lg = dc.add_argument_group("--to lerobot")

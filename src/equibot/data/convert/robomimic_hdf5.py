@@ -9,7 +9,7 @@ Source layout (robomimic's ``dataset_states_to_obs.py`` output)::
     data/demo_<k>/obs/robot0_eef_quat_site [T, 4]  grip-site orientation, (x, y, z, w) (robosuite >= 1.5)
     data/demo_<k>/obs/robot0_gripper_qpos  [T, 2]  finger joint positions (m)
     data/demo_<k>/obs/<cam>_depth     [T, H, W, 1] metric depth (m), image rows top to bottom
-    data/demo_<k>/obs/<cam>_segmentation_instance [T, H, W, 1] per-pixel instance ids (optional)
+    data/demo_<k>/obs/<cam>_segmentation_<kind> [T, H, W, 1] per-pixel ids, kind instance | element | class
     data/demo_<k>.attrs["camera_info"] JSON {cam: {intrinsics 3x3, extrinsics 4x4 camera pose in world}}
     mask/<filter_key>                 demo names of a split (optional, ``--filter-key``)
 
@@ -30,10 +30,14 @@ Mapping onto the task's layouts (:mod:`equibot.envs.robomimic`, :data:`ROBOMIMIC
 - ``pc`` [N, 3] (N: the task's points, 256 for can, 512 for square): depth pixels of the objects,
   unprojected with the camera's intrinsics and extrinsics (OpenCV convention: x right, y down,
   z forward, as robosuite's ``get_camera_extrinsic_matrix`` writes them), points below the task's
-  table top dropped, as the env does. Which pixels are objects: the instance ids given with
-  ``segment_ids`` (one group per id, the N points split evenly between them, the env's rule), or
-  every pixel of a boolean ``obs/<cam>_mask``. Each frame's points are resampled to N with a
-  seeded RNG (without replacement when there are enough).
+  table top dropped, as the env does. Which pixels are objects: the ids given with ``segment_ids``
+  in ``obs/<cam>_segmentation_<segmentation>``, one group per entry (an id or a list of ids; the N
+  points are split evenly between the groups, the env's rule), or every pixel of a boolean
+  ``obs/<cam>_mask``. Each frame's points are resampled to N with a seeded RNG (without
+  replacement when there are enough). The env observes Can's can *and its goal bin* (Square's
+  nut and peg); robosuite's ``instance`` segmentation has the can but counts the bins as arena
+  (id 0), so a cloud like the env's needs ``element`` segmentation (MuJoCo geom ids; -1 is
+  background) with the can's geoms as one group and ``bin2``'s as the other.
 
 What the file lacks is not invented: a dataset without depth images, camera parameters or a
 segmentation (robomimic's ``low_dim`` files have none) is refused with the command that
@@ -148,8 +152,12 @@ def _demo_names(f, src: Path, filter_key: str | None) -> list[str]:
     return sorted(names, key=lambda n: int(n[5:]))
 
 
-def _cloud(demo, name: str, camera: str, segment_ids: Sequence[int] | None, num_points: int, table_z: float,
-           rng: np.random.Generator, src: Path) -> np.ndarray:
+def _groups(segment_ids: Sequence[int | Sequence[int]] | None) -> list[list[int]]:
+    return [[int(i)] if np.isscalar(i) else [int(j) for j in i] for i in (segment_ids or [])]
+
+
+def _cloud(demo, name: str, camera: str, segment_ids: list[list[int]], segmentation: str, num_points: int,
+           table_z: float, rng: np.random.Generator, src: Path) -> np.ndarray:
     obs = demo["obs"]
     dkey = f"{camera}_depth"
     if dkey not in obs:
@@ -172,20 +180,20 @@ def _cloud(demo, name: str, camera: str, segment_ids: Sequence[int] | None, num_
             f"{src}: obs/{dkey} looks like MuJoCo's normalised depth buffer (all values in [0.9, 1]), not metres; "
             "convert it with robosuite's camera_utils.get_real_depth_map first (robomimic's own extraction does)"
         )
-    skey, mkey = f"{camera}_segmentation_instance", f"{camera}_mask"
+    skey, mkey = f"{camera}_segmentation_{segmentation}", f"{camera}_mask"
     if segment_ids:
         if skey not in obs:
             raise ConversionError(f"{src}: {name} has no obs/{skey}, which --segment-ids selects from; " + REGENERATE)
         seg = np.asarray(obs[skey][()])
         seg = seg[..., 0] if seg.ndim == 4 else seg
-        groups = [seg == i for i in segment_ids]
+        groups = [np.isin(seg, ids) for ids in segment_ids]
     elif mkey in obs:
         m = np.asarray(obs[mkey][()])
         groups = [(m[..., 0] if m.ndim == 4 else m) != 0]
     else:
         raise ConversionError(
-            f"{src}: which depth pixels are objects is unknown: give --segment-ids with the objects' instance ids in "
-            f"obs/{skey}, or store a boolean obs/{mkey}"
+            f"{src}: which depth pixels are objects is unknown: give --segment-ids with the objects' ids in "
+            f"obs/{skey} (see --segmentation), or store a boolean obs/{mkey}"
         )
     clouds = np.empty((len(depth), num_points, 3))
     share = np.full(len(groups), num_points // len(groups))
@@ -206,7 +214,8 @@ def _cloud(demo, name: str, camera: str, segment_ids: Sequence[int] | None, num_
 
 
 def convert_robomimic_hdf5(src: str | os.PathLike, out: str | os.PathLike, task: str | None = None,
-                           camera: str = "agentview", segment_ids: Sequence[int] | None = None,
+                           camera: str = "agentview", segment_ids: Sequence[int | Sequence[int]] | None = None,
+                           segmentation: str = "instance",
                            filter_key: str | None = None, seed: int = 0, overwrite: bool = False,
                            progress: bool = True, max_episodes: int | None = None) -> dict[str, Any]:
     """Convert a robomimic HDF5 file into an episode store for ``task`` (default: from ``env_args``).
@@ -249,8 +258,9 @@ def convert_robomimic_hdf5(src: str | os.PathLike, out: str | os.PathLike, task:
         spec = get_task(task)
         names = _demo_names(f, src, filter_key)[: max_episodes or None]
         rng = np.random.default_rng(seed)
+        groups = _groups(segment_ids)
         generator = {"converted_from": "robomimic.hdf5", "source": str(src.resolve()), "task": task, "env_name": env_name,
-                     "camera": camera, "segment_ids": list(segment_ids or []), "filter_key": filter_key, "seed": seed,
+                     "camera": camera, "segment_ids": groups, "segmentation": segmentation, "filter_key": filter_key, "seed": seed,
                      "controller_output_max": out_max.tolist(), "control_freq": freq}
         with staged_store(out, spec.state_layout, spec.action_layout, spec.num_points, generator,
                           extra_keys={"source_episode": ((), np.int64)}, overwrite=overwrite) as store:
@@ -272,7 +282,7 @@ def convert_robomimic_hdf5(src: str | os.PathLike, out: str | os.PathLike, task:
                                         quat_is_site=qkey.endswith("_site"))
                 if len(state) != t:
                     raise ConversionError(f"{src}: {name} has {len(state)} observations but {t} actions")
-                pc = _cloud(demo, name, camera, segment_ids, spec.num_points, TASKS[task]["table_z"], rng, src)
+                pc = _cloud(demo, name, camera, groups, segmentation, spec.num_points, TASKS[task]["table_z"], rng, src)
                 store.append_episode(pc, state, robomimic_action(actions, out_max, freq),
                                      source_episode=np.full(t, int(name[5:]), dtype=np.int64))
             frames = store.num_frames
