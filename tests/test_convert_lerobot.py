@@ -91,6 +91,10 @@ def test_datasets_reads_the_frames(tmp_path, store_path):
     np.testing.assert_array_equal(ds["observation.pointcloud"][:], src["pc"])
     np.testing.assert_array_equal(ds["observation.state"][:], src["state"])
     np.testing.assert_array_equal(ds["episode_seed"][:], src["episode_seed"])
+    # without features given, datasets takes them from the file's own "huggingface" schema metadata
+    plain = datasets.Dataset.from_parquet(str(out / "data/chunk-000/file-000.parquet"), cache_dir=str(tmp_path / "c2"))
+    assert plain.features == datasets.Features(feats)
+    np.testing.assert_array_equal(plain.with_format("numpy")["observation.pointcloud"][:], src["pc"])
 
 
 def test_foreign_datasets(tmp_path, store_path):
