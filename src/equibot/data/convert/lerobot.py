@@ -101,6 +101,25 @@ def _hf_feature(dtype: str, shape: tuple[int, ...]) -> dict:
     return {"shape": list(shape), "dtype": dtype, "_type": "Array2D"}
 
 
+def _with_array2d_fields(pa, table, features: dict[str, dict]):
+    """Tag [N, M] columns as Hugging Face datasets' ``Array2D`` extension type, as LeRobot's files have them.
+
+    The tag is Arrow's extension field metadata (name and serialised ``(shape, dtype)``), so that
+    ``datasets`` reads the column back as ``Array2D`` and a reader without ``datasets`` sees its
+    storage type, a list of lists.
+    """
+    fields = []
+    for field in table.schema:
+        ft = features[field.name]
+        if len(ft["shape"]) == 2:
+            field = field.with_metadata({
+                b"ARROW:extension:name": b"datasets.features.features.Array2DExtensionType",
+                b"ARROW:extension:metadata": json.dumps([list(ft["shape"]), ft["dtype"]]).encode(),
+            })
+        fields.append(field)
+    return table.cast(pa.schema(fields))
+
+
 def _stats(arr: np.ndarray) -> dict[str, np.ndarray]:
     """LeRobot's per-feature statistics over frames (axis 0; 1-d features keep a trailing 1)."""
     x = np.asarray(arr, dtype=np.float64)
@@ -180,7 +199,7 @@ def export_lerobot(store_path: str | os.PathLike, out: str | os.PathLike, fps: f
                 values.update({"timestamp": (frame / fps).astype(np.float32), "frame_index": frame,
                                "episode_index": np.full(t, e, dtype=np.int64), "index": start + frame,
                                "task_index": np.zeros(t, dtype=np.int64)})
-                table = pa.table({k: _column(pa, values[k]) for k in features})
+                table = _with_array2d_fields(pa, pa.table({k: _column(pa, values[k]) for k in features}), features)
                 if writer is None:
                     writer = pq.ParquetWriter(tmp / DATA_FILE, table.schema.with_metadata(schema_meta), compression="snappy")
                 writer.write_table(table.replace_schema_metadata(schema_meta))
