@@ -7,12 +7,16 @@ the rows are written in Diffusion Policy's layout, converted back, and compared 
 
 from __future__ import annotations
 
+import shutil
+
+import numcodecs
 import numpy as np
 import pytest
 import zarr
 
 from equibot.cli import main
 from equibot.data.convert import ConversionError, convert_dp_zarr
+from equibot.data.convert._common import require
 from equibot.data.store import EpisodeStore
 from equibot.envs.pusht import PUSHT_ACTION_LAYOUT, PUSHT_STATE_LAYOUT, PushTEnv
 from equibot.experts.pusht import PushTExpert
@@ -56,7 +60,8 @@ def write_dp_replay(path, episodes, keypoints: bool = True) -> None:
     state = np.concatenate([e["dp_state"] for e in episodes])
     action = np.concatenate([e["dp_action"] for e in episodes])
     ends = np.cumsum([len(e["dp_state"]) for e in episodes]).astype(np.int64)
-    root.create_array("data/state", data=state, chunks=(7, 5))
+    # Blosc, as Diffusion Policy's files are compressed
+    root.create_array("data/state", data=state, chunks=(7, 5), compressors=numcodecs.Blosc(cname="zstd", clevel=3))
     root.create_array("data/action", data=action, chunks=(7, 2))
     if keypoints:
         root.create_array("data/keypoint", data=np.zeros((len(state), 9, 2), np.float32))
@@ -135,3 +140,17 @@ def test_interrupted_conversion_leaves_nothing(tmp_path, episodes):
     with pytest.raises(KeyboardInterrupt):
         convert_dp_zarr(src, out, progress=False, _after_episode=boom)
     assert list(tmp_path.iterdir()) == [src]  # no output, no staging directory
+
+
+def test_zip_store(tmp_path, episodes):
+    """Diffusion Policy also ships replay buffers as .zarr.zip."""
+    write_dp_replay(tmp_path / "replay.zarr", episodes[:1])
+    zipped = shutil.make_archive(str(tmp_path / "replay"), "zip", root_dir=tmp_path / "replay.zarr")
+    zipped = shutil.move(zipped, tmp_path / "replay.zarr.zip")
+    assert convert_dp_zarr(zipped, tmp_path / "out.zarr", progress=False)["frames"] == STEPS
+    np.testing.assert_array_equal(EpisodeStore.open(tmp_path / "out.zarr").episode(0)["dp_state"], episodes[0]["dp_state"])
+
+
+def test_missing_optional_package_names_the_extra():
+    with pytest.raises(ConversionError, match=r"pip install 'equibot\[lerobot\]'"):
+        require("equibot_no_such_module", "lerobot", "the LeRobotDataset converter")

@@ -571,6 +571,8 @@ def cmd_data(a: argparse.Namespace) -> None:
     except KeyboardInterrupt as e:
         e.hint = f"Nothing was written at {a.out}; run the command again to convert."
         raise
+    except OSError as e:  # unreadable source, unwritable target, full disk: the message, not a traceback
+        raise ValueError(f"{e}; nothing was written at {a.out}") from e
     print(f"{info['out']}: {info['episodes']} episodes, {info['frames']} frames (from {a.src})")
 
 
