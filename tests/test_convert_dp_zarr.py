@@ -154,3 +154,12 @@ def test_zip_store(tmp_path, episodes):
 def test_missing_optional_package_names_the_extra():
     with pytest.raises(ConversionError, match=r"pip install 'equibot\[lerobot\]'"):
         require("equibot_no_such_module", "lerobot", "the LeRobotDataset converter")
+
+
+def test_stale_staging_of_a_dead_process_is_removed(tmp_path, episodes):
+    src, out = tmp_path / "replay.zarr", tmp_path / "out.zarr"
+    write_dp_replay(src, episodes[:1])
+    dead = tmp_path / ".out.zarr.converting-999999999"  # no such process
+    dead.mkdir()
+    convert_dp_zarr(src, out, progress=False)
+    assert not dead.exists() and EpisodeStore.open(out).num_episodes == 1

@@ -4,7 +4,8 @@ A converter never leaves a half-written output: it writes into a hidden staging 
 the target (``.<name>.converting-<pid>``), checks it, and only then renames it onto the target
 (``os.replace``; an existing target is replaced only with ``overwrite``, and is moved aside before
 the rename and deleted after it). Interrupted or failed conversions delete their staging
-directory; one left by a killed process is removed by the next conversion to the same target.
+directory; one left by a killed process (no longer running) is removed by the next conversion to the
+same target.
 """
 
 from __future__ import annotations
@@ -45,6 +46,17 @@ def _check_target(out: Path, overwrite: bool) -> None:
         raise ConversionError(f"{out} already exists; choose another output path, or pass --overwrite to replace it")
 
 
+def _alive(pid: str) -> bool:
+    """Whether process ``pid`` (a string from a staging directory's name) is running."""
+    try:
+        os.kill(int(pid), 0)
+    except (ValueError, ProcessLookupError):
+        return False
+    except PermissionError:  # someone else's process
+        return True
+    return True
+
+
 @contextlib.contextmanager
 def staged_dir(out: str | os.PathLike, overwrite: bool = False) -> Iterator[Path]:
     """Yield an empty staging directory; on success it replaces ``out`` atomically, on failure it is removed.
@@ -57,7 +69,8 @@ def staged_dir(out: str | os.PathLike, overwrite: bool = False) -> Iterator[Path
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.parent / f".{out.name}.converting-{os.getpid()}"
     for stale in out.parent.glob(f".{out.name}.converting-*"):  # left by a killed conversion
-        shutil.rmtree(stale, ignore_errors=True)
+        if not _alive(stale.name.rsplit("-", 1)[1]):
+            shutil.rmtree(stale, ignore_errors=True)
     tmp.mkdir()
     try:
         yield tmp
