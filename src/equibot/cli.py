@@ -4,6 +4,8 @@
     equibot demos --task pusht --num 200 --out data/pusht.zarr
     equibot train --task pusht --method equibot --data data/pusht.zarr --run runs/pusht/equibot_s0
     equibot eval  --run runs/pusht/equibot_s0 --setups original R S P RSP --episodes 50
+    equibot eval  --policy pretrained:pusht/equibot --setups original RSP --episodes 20 --out runs/eval_pretrained
+    equibot pretrained list                 # the pretrained policies; `pretrained pack` adds a run's checkpoint
     equibot report --runs runs/pusht/* --out experiments/pusht
     equibot import-reference CKPT OUT_DIR   # convert a checkpoint of the authors' code
     equibot serve --policy runs/pusht/equibot_s0   # serve predict_action_chunk to robots (localhost)
@@ -26,12 +28,14 @@ from pathlib import Path
 from .envs.ood import OOD_SETUPS, PAPER_SETUPS
 
 SETUP_CHOICES = list(OOD_SETUPS)
+#: ``--policy pretrained:<name>`` names a pretrained policy (equibot.pretrained).
+PRETRAINED_PREFIX = "pretrained:"
 
 # What an interrupted command has kept, printed on Ctrl-C instead of a traceback.
 INTERRUPT_HINTS = {
     "demos": "Every finished episode is in the store; the same command continues from there.",
     "train": "The last saved training state is kept; the same command with --resume continues from it.",
-    "eval": "Every finished episode is kept in the run's eval/ directory; the same command continues from them.",
+    "eval": "Every finished episode is kept (in the run's eval/ directory, or --out); the same command continues from them.",
 }
 
 
@@ -258,6 +262,11 @@ def cmd_eval(a: argparse.Namespace) -> None:
     import dataclasses
 
     _set_threads(a.threads)
+    if a.policy is not None:
+        return _eval_policy(a)
+    for flag, value in (("--task", a.task), ("--out", a.out), ("--label", a.label)):
+        if value is not None:
+            raise ValueError(f"{flag} goes with --policy; a run is evaluated on its own task (run.json) into <run>/eval/")
     for run in a.run:
         meta_path = Path(run) / "run.json"
         if not meta_path.is_file():
@@ -266,15 +275,77 @@ def cmd_eval(a: argparse.Namespace) -> None:
         if a.max_steps:
             task = dataclasses.replace(task, max_episode_steps=a.max_steps)
         try:
-            res = evaluate_run(Path(run), task, a.setups, a.episodes, a.checkpoints, num_workers=a.workers,
+            res = evaluate_run(Path(run), task, a.setups, a.episodes, a.checkpoints or 1, num_workers=a.workers,
                                num_videos=a.videos, paired_noise=not a.independent_noise, step=a.step,
-                               inference_backend=a.backend)
+                               inference_backend=a.backend, seed_base=a.seed_start)
         except KeyboardInterrupt as e:
             e.hint = f"Every finished episode is kept under {Path(run) / 'eval'}; the same command continues from them."
             raise
         for setup, eps in res.items():
             s = summarize(eps)
             print(f"{run} {setup}: score {s['mean']:.3f} ± {s['std']:.3f}, success {s['success_rate']:.2f} (n={s['n']})")
+
+
+def _policy_origin(spec: str) -> tuple[Path, str | None, str | None]:
+    """``(policy directory, task, method)`` of an ``eval --policy`` SPEC: ``pretrained:<name>`` (task and
+    method from its card), a policy directory (from run.json if it is a checkpoint of a run), or a run."""
+    from . import pretrained
+
+    if spec.startswith(PRETRAINED_PREFIX):
+        name = spec[len(PRETRAINED_PREFIX):]
+        directory, card = pretrained.path(name), pretrained.card(name)
+        return directory, card.get("task") or name.split("/")[0], card.get("method") or name.split("/")[1]
+    directory = resolve_policy_dir(spec)
+    run_meta = directory.parent.parent / "run.json"
+    if directory.parent.name == "checkpoints" and run_meta.is_file():
+        meta = json.loads(run_meta.read_text())
+        return directory, meta.get("task"), meta.get("method")
+    return directory, None, None
+
+
+def _eval_policy(a: argparse.Namespace) -> None:
+    """`equibot eval --policy SPEC --out DIR`: one policy outside a run (equibot.evaluation.standalone)."""
+    import dataclasses
+
+    from .evaluation.standalone import evaluate_policy
+    from .policies.base import read_checkpoint_config
+    from .tasks import get_task
+
+    if a.checkpoints is not None or a.step is not None:
+        raise ValueError("--checkpoints and --step choose checkpoints of a --run; --policy evaluates one policy")
+    if a.out is None:
+        raise ValueError(f"--policy {a.policy} needs --out DIR, the directory for results.json and the episode records")
+    directory, task_name, method = _policy_origin(a.policy)
+    if a.task is not None and task_name is not None and a.task != task_name:
+        raise ValueError(f"--policy {a.policy} was trained on task {task_name!r}, not {a.task!r}; drop --task or give "
+                         f"--task {task_name}")
+    task_name = a.task or task_name
+    if task_name is None:
+        raise ValueError(f"--policy {a.policy}: give --task, the task it was trained on (a bare policy directory does not say)")
+    task = get_task(task_name)
+    if a.max_steps:
+        task = dataclasses.replace(task, max_episode_steps=a.max_steps)
+    label = a.label or method or read_checkpoint_config(directory)["policy_type"]
+    out = Path(a.out)
+    try:
+        table = evaluate_policy(directory, task, a.setups, a.episodes, out, label=label, spec=a.policy,
+                                seed_start=a.seed_start, num_workers=a.workers, num_videos=a.videos,
+                                paired_noise=not a.independent_noise, inference_backend=a.backend)
+    except KeyboardInterrupt as e:
+        e.hint = f"Every finished episode is kept under {out}; the same command continues from them."
+        raise
+    for setup, s in table[label].items():
+        print(f"{a.policy} {setup}: score {s['mean']:.3f} ± {s['std']:.3f}, success {s['success_rate']:.2f} (n={s['n']})")
+    print(f"results: {out / 'results.json'} (table: {out / 'results.md'}; episodes: {out}/<setup>.json)")
+
+
+def _seed_start_arg(text: str) -> int:
+    from .evaluation.seeds import parse_seed_start
+
+    try:
+        return parse_seed_start(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def _group_runs(paths: list[str]) -> dict[str, list[Path]]:
@@ -297,6 +368,35 @@ def cmd_report(a: argparse.Namespace) -> None:
     groups = _group_runs(a.runs)
     results = aggregate(groups, a.setups)
     print(write_results(results, Path(a.out), title=a.title))
+
+
+# ------------------------------------------------------------------------------------- pretrained
+def cmd_pretrained(a: argparse.Namespace) -> None:
+    """`equibot pretrained list | pack` (equibot.pretrained)."""
+    from . import pretrained
+    from .pretrained.pack import pack, total_size
+
+    if a.pretrained_command == "list":
+        names = pretrained.available(a.root)
+        if not names:
+            where = a.root or ", ".join(str(r) for r in pretrained.roots())
+            print(f"no pretrained policies in {where}; pack one with `equibot pretrained pack --run RUN_DIR --name TASK/METHOD`")
+            return
+        for name in names:
+            d, card = pretrained.path(name, a.root), pretrained.card(name, a.root)
+            size = sum(f.stat().st_size for f in d.iterdir() if f.is_file())
+            src = card.get("source", {})
+            ev = card.get("evaluation", {})
+            score = ", ".join(f"{k} {v['mean']:.3f}" for k, v in ev.items()) or "not evaluated"
+            print(f"{name}: {size / 1e6:.1f} MB, {card.get('policy_type', '?')}, step {src.get('step', '?')} of "
+                  f"{src.get('run', '?')}; {score}  ({d})")
+        return
+    root = Path(a.root) if a.root else pretrained.default_pack_root()
+    target = pack(a.run, a.name, checkpoint=a.checkpoint, root=root, overwrite=a.overwrite, commit=a.commit)
+    card = pretrained.card(a.name, root)
+    print(f"packed {a.run}/checkpoints/{card['source']['checkpoint']} (EMA weights) as {a.name}: {target}, "
+          f"{card['size_bytes'] / 1e6:.1f} MB; {root} holds {len(pretrained.available(root))} pretrained policies, "
+          f"{total_size(root) / 1e6:.1f} MB in all")
 
 
 # ------------------------------------------------------------------------------------- quickstart
@@ -337,7 +437,12 @@ def cmd_import_reference(a: argparse.Namespace) -> None:
 
 
 def resolve_policy_dir(path: str) -> Path:
-    """A checkpoint directory (config.json + model.safetensors), or a run directory (its latest checkpoint)."""
+    """A checkpoint directory (config.json + model.safetensors), a run directory (its latest checkpoint),
+    or ``pretrained:<name>`` (:func:`equibot.pretrained.path`)."""
+    if str(path).startswith(PRETRAINED_PREFIX):
+        from . import pretrained
+
+        return pretrained.path(str(path)[len(PRETRAINED_PREFIX):])
     p = Path(path)
     if (p / "config.json").is_file():
         return p
@@ -508,6 +613,7 @@ def cmd_deploy(a: argparse.Namespace) -> None:
 
 # ------------------------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
+    from .evaluation.seeds import TEST_SEEDS, VALIDATION_SEEDS
     from .tasks import METHODS, task_names
 
     p = argparse.ArgumentParser(prog="equibot", description="SIM(3)-equivariant diffusion policies: demos, training, evaluation.",
@@ -565,13 +671,31 @@ def build_parser() -> argparse.ArgumentParser:
                         "minutes of compilation (needs a C++ compiler on CPU)")
     t.set_defaults(func=cmd_train)
 
-    e = sub.add_parser("eval", help="evaluate runs on OOD setups (fixed seeds, parallel episodes)")
-    e.add_argument("--run", required=True, nargs="+", help="run directories")
+    e = sub.add_parser("eval", help="evaluate runs, or one policy, on OOD setups (fixed seeds, parallel episodes)",
+                       description="Evaluate training runs (--run: their checkpoints, results in <run>/eval/) or one "
+                                   "saved policy (--policy pretrained:<name> or a policy directory, results in "
+                                   "--out DIR/results.json) on OOD setups, on fixed episode seeds. Resumable: the same "
+                                   "command continues an interrupted evaluation.")
+    what = e.add_mutually_exclusive_group(required=True)
+    what.add_argument("--run", nargs="+", help="run directories")
+    what.add_argument("--policy", default=None, metavar="SPEC",
+                      help="one policy outside a run: pretrained:<name> (`equibot pretrained list`), a policy directory "
+                           "(config.json + model.safetensors) or a run directory (its latest checkpoint); needs --out")
+    e.add_argument("--task", default=None, choices=task_names(),
+                   help="with --policy: the task it was trained on (default: the pretrained policy's or the run's)")
+    e.add_argument("--out", default=None, metavar="DIR",
+                   help="with --policy: directory for results.json, results.md and the per-episode records <setup>.json")
+    e.add_argument("--label", default=None,
+                   help="with --policy: the method key of results.json (default: the pretrained policy's method, the "
+                        "run's, or the policy type)")
     e.add_argument("--setups", nargs="+", default=list(PAPER_SETUPS), choices=SETUP_CHOICES)
     e.add_argument("--episodes", type=int, default=50, help="episodes per setup and checkpoint (the paper: 10)")
-    e.add_argument("--checkpoints", type=int, default=1, help="evaluate the last K checkpoints (the paper: 5)")
+    e.add_argument("--seed-start", type=_seed_start_arg, default=TEST_SEEDS.start, metavar="S",
+                   help=f"episode seeds S, S+1, ... (default {TEST_SEEDS.start}, the test range, which every committed "
+                        f"result used; 'validation' = {VALIDATION_SEEDS.start}, for tuning without the test scenes)")
+    e.add_argument("--checkpoints", type=int, default=None, help="with --run: evaluate the last K checkpoints (default 1; the paper: 5)")
     e.add_argument("--step", type=int, default=None, metavar="N",
-                   help="evaluate only the checkpoint of training step N, into <run>/eval/step_<N>/ (an intermediate "
+                   help="with --run: evaluate only the checkpoint of training step N, into <run>/eval/step_<N>/ (an intermediate "
                         "look, e.g. a learning curve; the run's own eval/ files are left as they are)")
     e.add_argument("--workers", type=int, default=2, help="environment worker processes (default 2; one per core)")
     e.add_argument("--threads", type=int, default=None, metavar="N", help="torch threads of the policy (default: one per core)")
@@ -584,6 +708,27 @@ def build_parser() -> argparse.ArgumentParser:
                    help="where the policies' noise-prediction network runs (policy.optimize_for_inference; "
                         "onnxruntime needs the onnx extra)")
     e.set_defaults(func=cmd_eval)
+
+    pt = sub.add_parser("pretrained", help="list pretrained policies, or pack a run's checkpoint as one",
+                        description="Pretrained policies by name (equibot.pretrained.load('pusht/equibot'), "
+                                    "`equibot eval --policy pretrained:pusht/equibot`). Searched in $EQUIBOT_PRETRAINED_PATH "
+                                    "(directories separated by ':'), then in the ones that ship with equibot.")
+    pts = pt.add_subparsers(dest="pretrained_command", required=True)
+    pl = pts.add_parser("list", help="the available pretrained policies: name, size, source, evaluation")
+    pl.add_argument("--root", default=None, help="list only this directory (default: every searched one)")
+    pp = pts.add_parser("pack", help="copy a run's EMA checkpoint (default: the newest) as a named pretrained policy",
+                        description="Copy a training run's EMA checkpoint into <root>/<task>/<method>/ with a card.json "
+                                    "and README.md (source run, training command, seed, steps, commit, date, the run's "
+                                    "evaluation of that checkpoint, size), atomically.")
+    pp.add_argument("--run", required=True, help="the training run (run.json, checkpoints/step_*)")
+    pp.add_argument("--name", required=True, help="<task>/<method>, e.g. pusht/equibot")
+    pp.add_argument("--checkpoint", default=None, help="step_NNNNNNN or a step number (default: the newest checkpoint)")
+    pp.add_argument("--root", default=None,
+                    help="where to put it (default: the first $EQUIBOT_PRETRAINED_PATH directory, else the package's "
+                         "pretrained/ folder, which in a clone is src/equibot/pretrained/)")
+    pp.add_argument("--commit", default=None, help="the commit the run was trained with, recorded in the card")
+    pp.add_argument("--overwrite", action="store_true", help="replace a policy of the same name")
+    pt.set_defaults(func=cmd_pretrained)
 
     r = sub.add_parser("report", help="aggregate evaluated runs into results.json, a markdown table and a bar chart")
     r.add_argument("--runs", required=True, nargs="+", help="run directories (grouped by the method in run.json)")

@@ -7,7 +7,8 @@ with fixed episode seeds):
   (each loadable by :func:`equibot.policies.load_policy`); the last ``num_checkpoints`` in sorted
   order are evaluated (the paper: 5);
 * each checkpoint plays ``episodes`` episodes per OOD setup on the FIXED seed list
-  ``range(seed_base, seed_base + episodes)``, the same for every checkpoint, run and method, so all
+  ``range(seed_base, seed_base + episodes)`` (by default the test range's first seeds, 100000, ...:
+  :mod:`equibot.evaluation.seeds`), the same for every checkpoint, run and method, so all
   methods see exactly the same scenes (the reference instead continues one RNG across checkpoints;
   fixed seeds make the comparison paired and the files reproducible);
 * the reported number of a method in a setup is mean ± std of the episode score pooled over
@@ -33,6 +34,7 @@ from typing import Sequence
 from ..tasks import TaskSpec
 from ..io import atomic_write_text, file_sha256
 from .rollout import evaluate
+from .seeds import TEST_SEEDS, episode_seeds
 from .stats import summarize
 
 __all__ = ["evaluate_run", "aggregate", "list_checkpoints", "eval_file", "EVAL_FORMAT"]
@@ -66,7 +68,7 @@ def evaluate_run(
     setups: Sequence[str],
     episodes: int,
     num_checkpoints: int = 1,
-    seed_base: int = 100_000,
+    seed_base: int = TEST_SEEDS.start,
     num_workers: int = 2,
     num_videos: int = 0,
     progress: bool = True,
@@ -78,7 +80,8 @@ def evaluate_run(
 ) -> dict:
     """Evaluate the last ``num_checkpoints`` checkpoints of a run on every setup.
 
-    Every checkpoint plays the seeds ``range(seed_base, seed_base + episodes)`` in every setup
+    Every checkpoint plays the seeds ``range(seed_base, seed_base + episodes)`` in every setup (by
+    default the first of :data:`~equibot.evaluation.seeds.TEST_SEEDS`)
     (:func:`~equibot.evaluation.rollout.evaluate` with ``sample_seed`` and ``paired_noise``: by
     default the noise of a rotated scene is rotated with it). The per-episode results
     of a setup (all checkpoints) are written to ``run_dir/eval/<setup>.json`` as soon as the setup
@@ -129,7 +132,7 @@ def evaluate_run(
         ckpts, eval_dir = chosen, eval_dir / chosen[0].name
     else:
         ckpts = ckpts[-num_checkpoints:]
-    seeds = list(range(int(seed_base), int(seed_base) + int(episodes)))
+    seeds = episode_seeds(seed_base, episodes)
     video_dir = eval_dir / "videos"
     eval_dir.mkdir(parents=True, exist_ok=True)
 
