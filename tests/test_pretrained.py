@@ -112,6 +112,8 @@ def test_an_unknown_name_is_refused_with_the_available_ones(root, tmp_path, caps
         pretrained.path("pusht/tiny", root=tmp_path / "empty")
     err = _error(capsys, ["eval", "--policy", "pretrained:pusht/nope", "--out", str(tmp_path / "o"), *EVAL_FAST])
     assert "no pretrained policy 'pusht/nope'" in err and "available: pusht/tiny" in err
+    err = _error(capsys, ["eval", "--policy", "pretrained:pusht/tiny", "--task", "fold", "--out", str(tmp_path / "o"), *EVAL_FAST])
+    assert "was trained on task 'pusht', not 'fold'" in err
     assert not (tmp_path / "o").exists()
 
 
@@ -179,6 +181,14 @@ def test_pack_copies_the_newest_ema_checkpoint_with_its_card(tiny_run, tmp_path,
     assert out.startswith("pusht/dp_tiny: ") and "step 1 of" in out and "not evaluated" in out
     err = _error(capsys, ["pretrained", "pack", "--run", str(tmp_path), "--name", "pusht/x", "--root", str(r)])
     assert "is not a training run (no run.json)" in err
+    # an evaluation of other weights under the checkpoint's name (replaced since) is not the card's
+    record_file = tiny_run / "eval" / "original.json"
+    record = json.loads(record_file.read_text())
+    record["checkpoint_sha256"]["step_0000002"] = "0" * 64
+    record_file.write_text(json.dumps(record))
+    main(["pretrained", "pack", "--run", str(tiny_run), "--name", "pusht/dp_tiny", "--root", str(r), "--overwrite"])
+    card = json.loads((d / "card.json").read_text())
+    assert card["source"]["checkpoint"] == "step_0000002" and card["evaluation"] == {}
     err = _error(capsys, ["pretrained", "pack", "--run", str(tiny_run), "--name", "pusht/x", "--root", str(r), "--checkpoint", "7"])
     assert "has no checkpoint '7'; it has step_0000001, step_0000002" in err
 

@@ -275,7 +275,7 @@ def cmd_eval(a: argparse.Namespace) -> None:
         if a.max_steps:
             task = dataclasses.replace(task, max_episode_steps=a.max_steps)
         try:
-            res = evaluate_run(Path(run), task, a.setups, a.episodes, a.checkpoints or 1, num_workers=a.workers,
+            res = evaluate_run(Path(run), task, a.setups, a.episodes, 1 if a.checkpoints is None else a.checkpoints, num_workers=a.workers,
                                num_videos=a.videos, paired_noise=not a.independent_noise, step=a.step,
                                inference_backend=a.backend, seed_base=a.seed_start)
         except KeyboardInterrupt as e:
