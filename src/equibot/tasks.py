@@ -96,6 +96,14 @@ METHODS: dict[str, MethodSpec] = {
     "equibot": MethodSpec("equibot", "equibot"),
     "dp": MethodSpec("dp", "dp"),
     "dp_aug": MethodSpec("dp_aug", "dp", augment=True),
+    # EquivAct (deterministic, single step) and EquivAct with a diffusion head at action horizon 1 and at
+    # EquiBot's horizons (the paper's architecture ablation); the task's EquiBot settings (encoder depth,
+    # kNN, sampler) apply, and down_dims=() because these have no U-Net (docs/methods.md, "EquivAct").
+    "equivact": MethodSpec("equivact", "equivact", config=dict(down_dims=()), task_overrides="equibot"),
+    "equivact_diffusion": MethodSpec("equivact_diffusion", "equivact_diffusion", config=dict(down_dims=()),
+                                     task_overrides="equibot"),
+    "equivact_diffusion_h16": MethodSpec("equivact_diffusion_h16", "equivact_diffusion", task_overrides="equibot",
+                                         config=dict(down_dims=(), obs_horizon=2, pred_horizon=16, action_horizon=8)),
 }
 
 _TASKS: dict[str, Callable[[], TaskSpec]] = {}

@@ -4,6 +4,7 @@ from .base import POLICY_TYPES, CheckpointError, DiffusionPolicyBase, load_polic
 from .config import DiffusionPolicyConfig, EquiBotConfig, PolicyConfig
 from .dp import DiffusionPolicy
 from .equibot import EquiBotPolicy
+from .equivact import EquivActConfig, EquivActDiffusionConfig, EquivActDiffusionPolicy, EquivActPolicy  # noqa: F401
 
 __all__ = [
     "POLICY_TYPES", "CheckpointError", "DiffusionPolicyBase", "load_policy", "PolicyConfig",
