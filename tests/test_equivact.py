@@ -273,3 +273,25 @@ def test_select_action_runs_one_action_per_prediction():
     assert torch.allclose(a, policy.predict_action_chunk(obs)[:, 0])
     with pytest.raises(ValueError, match="only 'eager'"):
         policy.optimize_for_inference("bf16")
+
+
+def test_each_arm_reads_the_per_point_head_at_its_nearest_point():
+    """The head evaluated at every point, read at each arm's nearest cloud point, is the policy's
+    (canonical) action: the shortcut of evaluating it at those points only changes nothing."""
+    policy = _equivact()
+    obs = _obs(policy.config)
+    pc, state = obs["pc"], obs["state"]
+    state[1, 0, :3] = pc[1, 0, 5]  # arm 0 of sample 1 sits on point 5
+    with torch.no_grad():
+        ctx = policy._encode(pc, state)
+        assert int(ctx["nearest"][1, 0]) == 5
+        full = policy.encoder(pc[:, -1], policy.target_norm, per_point=True)["per_point"]  # [B, c, 3, N]
+        vec, _ = policy.head(full, ctx["global_feat"], ctx["z"], ctx["scalar_cond"])  # [B, 4, 3, N]
+        chunk = policy._heads(ctx)[:, 0]
+    r = policy.action_routing
+    got = r.vectors(chunk)  # [B, 4, 3]
+    for i, arm in enumerate(policy.arms):
+        idx = ctx["nearest"][:, i]
+        for k in arm.action_vectors:
+            want = vec[torch.arange(len(idx)), k, :, idx]
+            assert torch.allclose(got[:, k], want, atol=1e-12)
