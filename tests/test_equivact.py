@@ -79,12 +79,17 @@ def test_layouts_that_do_not_fit_the_rule_are_explained():
         EquivActConfig.preset("tiny", state_layout=no_point, action_layout=POINT_ACTION)
 
 
-def test_every_equivact_method_builds_for_every_task_layout():
+@pytest.mark.parametrize("task_name, eefs", [("pusht", ["agent_pos"]), ("can", ["eef_pos"]),
+                                             ("close", ["robot0/eef_pos", "robot1/eef_pos"])])
+def test_every_equivact_method_builds_for_each_layout_family(task_name, eefs):
+    task = get_task(task_name)
     for name in ("equivact", "equivact_diffusion", "equivact_diffusion_h16"):
-        policy = build_policy(get_task("pusht"), METHODS[name])
+        policy = build_policy(task, METHODS[name])
         cfg = policy.config
-        assert cfg.down_dims == () and cfg.encoder_layers == 2  # the task's EquiBot settings apply
-        assert EquivActDiffusionConfig.from_dict(cfg.to_dict()) == cfg or EquivActConfig.from_dict(cfg.to_dict()) == cfg
+        assert cfg.down_dims == () and cfg.noise_scheduler == "ddim"  # the task's EquiBot settings apply
+        assert [a.eef_field for a in policy.arms] == eefs
+        assert type(cfg).from_dict(cfg.to_dict()) == cfg
+    assert build_policy(get_task("pusht"), METHODS["equivact"]).config.encoder_layers == 2
     h16 = build_policy(get_task("pusht"), METHODS["equivact_diffusion_h16"]).config
     assert (h16.obs_horizon, h16.pred_horizon, h16.action_horizon) == (2, 16, 8)
 
