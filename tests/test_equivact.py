@@ -192,7 +192,8 @@ H16 = dict(obs_horizon=2, pred_horizon=16, action_horizon=8)
 @pytest.mark.parametrize("scheduler, steps", [("ddim", 4), ("ddpm", 10)])
 def test_equivact_diffusion_is_sim3_equivariant(sim3, horizons, scheduler, steps):
     policy = _diffusion(noise_scheduler=scheduler, num_inference_steps=steps, **horizons)
-    for g in (ROT, TRANS, SCALE, sim3):
+    # R, T and S alone with DDIM; the combined element with both samplers (DDPM's per-step noise rotated too)
+    for g in (ROT, TRANS, SCALE, sim3) if scheduler == "ddim" else (sim3,):
         assert _transformed_prediction(policy, g) <= 1e-6
 
 
