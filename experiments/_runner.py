@@ -1,4 +1,5 @@
-"""What the experiment scripts share: running a CLI step into a log, and the run_info.json record."""
+"""What the experiment scripts share: the sweep options and running a sweep (:mod:`equibot.sweep`,
+Ray), running a single CLI step in the foreground into a log, and the run_info.json record."""
 
 from __future__ import annotations
 
@@ -35,8 +36,8 @@ def forward_stop_signals() -> None:
 
 
 def sh(cmd: list[str], log: Path, threads: int = 1) -> None:
-    """Run ``cmd`` on ``threads`` threads (one by default: several steps run side by side, one per
-    core), appending its output to ``log``."""
+    """Run ``cmd`` here, in the foreground, on ``threads`` threads, appending its output to ``log``
+    (the steps outside a sweep, e.g. the report)."""
     if _stop_signal:
         raise SystemExit(f"stopped before: {' '.join(cmd)} (re-run the same command to resume)")
     env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
@@ -65,13 +66,67 @@ def add_training_options(ap) -> None:
                     help="save each run's training state every N steps, so a killed run loses at most N steps")
 
 
-def add_threads_option(ap) -> None:
-    """``--threads``: threads per training/evaluation process."""
-    ap.add_argument("--threads", type=int, default=1,
-                    help="threads per training/evaluation process (with fewer runs left than cores, e.g. the last "
-                         "long run, --jobs 1 --threads 2 uses both cores; a resumed run continues the same schedule). "
-                         "Run nothing beside a multi-threaded process: on a machine with as many threads as cores, "
-                         "one more busy process slows its steps many times over")
+def add_sweep_options(ap, jobs_default: int = 2) -> None:
+    """Where and how big the sweep's jobs run: ``--address``, ``--jobs``, ``--cpus-per-job`` (alias
+    ``--threads``), ``--gpus-per-job``."""
+    g = ap.add_argument_group("sweep (Ray; needs the sweep extra: pip install \"equibot[sweep]\")")
+    g.add_argument("--address", default=None,
+                   help="run the jobs on this Ray cluster ('auto': the one this node belongs to, or host:port); "
+                        "default: a local Ray instance of --jobs x --cpus-per-job CPUs. The --work folder must be on "
+                        "a filesystem every node shares")
+    g.add_argument("--jobs", type=int, default=jobs_default,
+                   help="local instance only: jobs at a time (its CPUs are --jobs x --cpus-per-job); on a cluster "
+                        "(--address) its CPUs and GPUs decide")
+    g.add_argument("--cpus-per-job", "--threads", dest="cpus_per_job", type=int, default=1, metavar="N",
+                   help="CPUs each training/evaluation job declares to Ray, and its torch threads (default 1). "
+                        "With fewer runs left than cores, e.g. the last long run, --jobs 1 --cpus-per-job 2 uses both "
+                        "cores; a resumed run continues the same schedule. Run nothing beside a multi-threaded job: "
+                        "on a machine with as many threads as cores, one more busy process slows its steps many times over")
+    g.add_argument("--gpus-per-job", type=float, default=0, metavar="G",
+                   help="GPUs each training job declares (default 0: train on the CPU); `equibot train` uses the GPU "
+                        "Ray assigns it. Demonstrations and evaluation run on CPUs")
+
+
+def check_sweep_options(args) -> None:
+    """Refuse impossible sweep options with a message naming the fix."""
+    if args.jobs < 1:
+        raise SystemExit(f"--jobs {args.jobs}: give at least 1")
+    if args.cpus_per_job < 1:
+        raise SystemExit(f"--cpus-per-job {args.cpus_per_job}: give at least 1 CPU per job")
+    if args.gpus_per_job < 0:
+        raise SystemExit(f"--gpus-per-job {args.gpus_per_job}: give 0 (CPU) or more")
+
+
+def run_sweep(jobs, args, info: dict, info_path: Path) -> None:
+    """Run ``jobs`` (:class:`equibot.sweep.Job`, named by their ``durations_s`` keys) with the sweep
+    options of :func:`add_sweep_options`, adding each finished job's seconds to ``info`` and saving
+    it. Exits with a clear message when Ray is missing, a job failed (each named with its log's
+    tail) or the sweep was stopped (SIGINT/SIGTERM: the running jobs saved their state)."""
+    from equibot.sweep import SweepStopped, SweepUnavailable, run_jobs
+
+    durations = info["durations_s"]
+
+    def on_result(job, res):
+        if res.status in ("done", "stopped"):
+            durations[job.name] = durations.get(job.name, 0) + res.seconds
+            save_run_info(info_path, info)
+
+    try:
+        result = run_jobs(jobs, address=args.address, num_cpus=args.jobs * args.cpus_per_job, on_result=on_result)
+    except SweepUnavailable as e:
+        raise SystemExit(f"error: {e}") from None
+    except SweepStopped as e:
+        print(str(e), file=sys.stderr)
+        raise SystemExit(128 + e.signum) from None
+    if not result.ok:
+        raise SystemExit(f"{len(result.by_status('failed'))} job(s) failed:\n{result.failure_report()}\n"
+                         "The other jobs' results are kept: fix the cause and re-run the same command "
+                         "(finished jobs are skipped)")
+
+
+def job_log(work: Path, name: str) -> Path:
+    """The log file of the sweep job ``name``: ``<work>/logs/<name>.log``."""
+    return Path(work) / "logs" / f"{name}.log"
 
 
 def resume_flag(run: Path) -> list[str]:

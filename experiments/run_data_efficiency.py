@@ -6,15 +6,23 @@ Steps, each resumable (re-running the same command skips what is done and contin
 1. per task, ``max(--demos)`` scripted demonstrations (``equibot demos``); a run trained on N
    demonstrations uses the first N episodes of that store (``equibot train --num-demos N``), so the
    smaller sets are subsets of the larger ones;
-2. training, one run per task x method x N x seed, ``--jobs`` runs at a time, one thread each, the
-   smallest N first for every method (so a partial report compares methods at the same N);
-3. evaluation of every run on the Original setup with the same fixed episode seeds;
+2. training, one run per task x method x N x seed, each job ``--cpus-per-job`` CPUs (its torch
+   threads, default one) and ``--gpus-per-job`` GPUs (default none), the smallest N first for every
+   method (so a partial report compares methods at the same N);
+3. evaluation of every run on the Original setup with the same fixed episode seeds, each run as soon
+   as its training is done;
 4. the held-out action error of every run (:mod:`equibot.evaluation.offline`): its executed
    actions against the demonstrator's on ``--holdout`` demonstrations no run was trained on (the
    episodes after the largest training set), cached in ``<run>/eval/heldout.json``;
 5. the report: ``results.json`` keyed ``{task: {method: {"25": cell, ...}}}`` (cells as in the OOD
    experiments: mean, std, success_rate, n, success_ci95, mean_ci95), ``results.md``,
    ``results.png`` and ``run_info.json`` (command, machine, durations, date) in ``--out``.
+
+Steps 1-3 are the jobs of a sweep (:mod:`equibot.sweep`: Ray tasks with declared resources; needs
+``pip install "equibot[sweep]"``) on a local Ray instance of ``--jobs`` x ``--cpus-per-job`` CPUs, or on
+a running cluster with ``--address auto`` (the work folder on a filesystem all nodes share). Each
+job's output goes to ``<work>/logs/<job>.log``; a failed job is named with its log's tail and the
+others go on. Ctrl-C or SIGTERM stops the running jobs with SIGTERM (training saves its state).
 
 Every evaluated run is also recorded in ``--out/runs.json`` (its evaluation episodes and cell, held-out
 error, training summary and steps), and the report takes a run that is not under ``--work`` from its
@@ -35,13 +43,11 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from _runner import (
-    EQUIBOT, add_threads_option, add_training_options, forward_stop_signals, load_run_info, resume_flag, save_run_info, sh,
-    train_overrides,
-    training_seconds,
+    add_sweep_options, add_training_options, check_sweep_options, forward_stop_signals, job_log, load_run_info,
+    resume_flag, run_sweep, save_run_info, train_overrides, training_seconds,
 )
 
 
@@ -189,6 +195,40 @@ def pooled_cell(records: list[dict]) -> dict:
     return summarize([e for r in records for e in r["episodes"]])
 
 
+def sweep_jobs(args, work: Path, data: dict, runs: dict, todo: list) -> list:
+    """The jobs that train and evaluate the runs ``todo`` (keys ``(task, method, n, seed)``), named by
+    their ``run_info.json`` duration keys: per task its demonstrations, then per run its training and,
+    right after it, its evaluation (so each run is evaluated as soon as it is trained)."""
+    from equibot.sweep import Job, demos_done, evaluation_todo, training_done
+
+    jobs = []
+    num = max(args.demos) + args.holdout
+    for task in args.tasks:
+        if any(k[0] == task for k in todo):
+            jobs.append(Job(f"demos_{task}", ["equibot", "demos", "--task", task, "--num", str(num), "--out",
+                                              str(data[task]), "--workers", str(args.jobs)],
+                            job_log(work, f"demos_{task}"), done=lambda task=task: demos_done(data[task], num),
+                            cpus=args.jobs))
+    for key in todo:
+        task, m, n, s = key
+        run, name = runs[key], f"{task}_{m}_n{n}_s{s}"
+
+        def train_cmd(task=task, m=m, n=n, s=s, run=run):
+            return ["equibot", "train", "--task", task, "--method", m, "--data", str(data[task]), "--run", str(run),
+                    "--num-demos", str(n), "--seed", str(s), "--steps", str(args.steps), *resume_flag(run),
+                    *train_overrides(args, m)]
+
+        jobs.append(Job(f"train_{name}", train_cmd, job_log(work, f"train_{name}"), after=[f"demos_{task}"],
+                        done=lambda run=run: training_done(run, args.steps), cpus=args.cpus_per_job, gpus=args.gpus_per_job))
+        jobs.append(Job(f"eval_{name}", ["equibot", "eval", "--run", str(run), "--setups", "original", "--episodes",
+                                         str(args.episodes), "--checkpoints", str(args.checkpoints), "--workers", "1",
+                                         "--videos", "1"],
+                        job_log(work, f"eval_{name}"), after=[f"train_{name}"],
+                        done=lambda run=run: not evaluation_todo(run, ["original"], args.episodes, args.checkpoints),
+                        cpus=args.cpus_per_job))
+    return jobs
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--tasks", nargs="+", default=["can", "square"])
@@ -203,12 +243,12 @@ def main() -> None:
     ap.add_argument("--checkpoints", type=int, default=1, help="last checkpoints evaluated per run")
     ap.add_argument("--holdout", type=int, default=10, help="extra demonstrations kept out of training")
     ap.add_argument("--holdout-windows", type=int, default=256, help="held-out windows scored per run")
-    ap.add_argument("--jobs", type=int, default=2, help="demo/training/evaluation processes at a time")
-    add_threads_option(ap)
+    add_sweep_options(ap)
     ap.add_argument("--report-only", action="store_true",
                     help="only pool the evaluated runs into the report, leaving the others' cells empty "
                          "(a partial report while training continues; each task keeps the steps it was trained with)")
     args = ap.parse_args()
+    check_sweep_options(args)
     forward_stop_signals()
     from equibot.runtime import use_offscreen_rendering
 
@@ -217,7 +257,6 @@ def main() -> None:
     out, work = Path(args.out), Path(args.work)
     out.mkdir(parents=True, exist_ok=True)
     work.mkdir(parents=True, exist_ok=True)
-    log = work / "log.txt"
     info_path = out / "run_info.json"
     info = load_run_info(info_path, vars(args))
     durations = info["durations_s"]
@@ -237,48 +276,9 @@ def main() -> None:
         print(f"{len(recorded)} run(s) reported from {records_path}, not trained here: "
               + ", ".join(record_key(k) for k in keys if k in recorded))
 
-    data = {}
-    for task in args.tasks:
-        data[task] = work / f"{task}_demos.zarr"
-        if args.report_only or not any(k[0] == task for k in todo):
-            continue
-        t = time.perf_counter()
-        sh(EQUIBOT + ["demos", "--task", task, "--num", str(max(args.demos) + args.holdout), "--out", str(data[task]),
-                      "--workers", str(args.jobs)], log)
-        durations[f"demos_{task}"] = durations.get(f"demos_{task}", 0) + time.perf_counter() - t
-        save_run_info(info_path, info)
-
-    def train(key):
-        task, m, n, s = key
-        t = time.perf_counter()
-        cmd = ["train", "--task", task, "--method", m, "--data", str(data[task]), "--run", str(runs[key]),
-               "--num-demos", str(n), "--seed", str(s), "--steps", str(args.steps), *resume_flag(runs[key]),
-               *train_overrides(args, m)]
-        sh(EQUIBOT + cmd, log, args.threads)
-        return key, time.perf_counter() - t
-
-    def evaluate(key):
-        run = runs[key]
-        t = time.perf_counter()
-        if not (run / "eval" / "original.json").exists():
-            sh(EQUIBOT + ["eval", "--run", str(run), "--setups", "original", "--episodes", str(args.episodes),
-                          "--checkpoints", str(args.checkpoints), "--workers", "1", "--videos", "1"], log, args.threads)
-        return key, time.perf_counter() - t
-
-    def name(kind, key):
-        return f"{kind}_{key[0]}_{key[1]}_n{key[2]}_s{key[3]}"
-
-    # train and evaluate each run as soon as it is trained, so partial results accumulate
-    def train_and_evaluate(key):
-        _, dt_train = train(key)
-        _, dt_eval = evaluate(key)
-        return key, dt_train, dt_eval
-
-    with ThreadPoolExecutor(args.jobs) as pool:
-        for key, dt_train, dt_eval in pool.map(train_and_evaluate, [] if args.report_only else todo):
-            durations[name("train", key)] = durations.get(name("train", key), 0) + dt_train
-            durations[name("eval", key)] = durations.get(name("eval", key), 0) + dt_eval
-            save_run_info(info_path, info)
+    data = {task: work / f"{task}_demos.zarr" for task in args.tasks}
+    if not args.report_only:
+        run_sweep(sweep_jobs(args, work, data, runs, todo), args, info, info_path)
 
     from equibot.evaluation.report import write_data_efficiency_results
 

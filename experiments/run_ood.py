@@ -1,19 +1,23 @@
-r"""Reproduce the paper's OOD comparison (Fig. 4) for one task on this machine.
+r"""Reproduce the paper's OOD comparison (Fig. 4) for one task on this machine or a Ray cluster.
 
-Steps, each resumable (re-running the same command skips what is done and continues the rest):
+Steps, each a job of a sweep (:mod:`equibot.sweep`: Ray tasks with declared CPUs/GPUs; needs
+``pip install "equibot[sweep]"``), each resumable (re-running the same command skips the finished
+jobs and continues the rest):
 
-1. scripted demonstrations (``equibot demos``);
-2. training, one run per method x seed (``equibot train``), ``--jobs`` runs at a time, ``--threads``
-   threads each (default one);
+1. scripted demonstrations (``equibot demos``), ``--jobs`` x ``--cpus-per-job`` worker processes;
+2. training, one run per method x seed (``equibot train``), each job ``--cpus-per-job`` CPUs (its
+   torch threads, default one) and ``--gpus-per-job`` GPUs (default none);
 3. evaluation of every run on every setup with the same fixed episode seeds (``equibot eval``), each
    run as soon as its training is done;
 4. the report: ``results.json``, ``results.md`` and ``results.png`` in the output directory, plus
    ``run_info.json`` with the command, machine, durations and date.
 
-Stopping it (Ctrl-C, or SIGTERM, which it passes on to the step in progress) saves the running
-training's state; the same command then continues. For long runs, ``--compile equibot`` compiles
-EquiBot's networks (faster steps after minutes of compilation) and ``--state-every N`` bounds what a
-hard kill loses.
+Jobs run on a local Ray instance of ``--jobs`` x ``--cpus-per-job`` CPUs, or on a running cluster
+with ``--address auto`` (the work folder must then be on a filesystem all nodes share). Each job's
+output goes to ``<work>/logs/<job>.log``; a failed job is named with its log's tail and the others go
+on. Stopping it (Ctrl-C, or SIGTERM) stops the running jobs with SIGTERM, so training saves its state;
+the same command then continues. For long runs, ``--compile equibot`` compiles EquiBot's networks
+(faster steps after minutes of compilation) and ``--state-every N`` bounds what a hard kill loses.
 
 Example (the Push T experiment; experiments/pusht/README.md has the exact commands behind its tables)::
 
@@ -26,16 +30,48 @@ from __future__ import annotations
 
 import argparse
 import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from equibot.envs.ood import OOD_SETUPS, PAPER_SETUPS
 
 from _runner import (
-    EQUIBOT, add_threads_option, add_training_options, forward_stop_signals, load_run_info, resume_flag, save_run_info, sh,
-    train_overrides,
-    training_seconds,
+    EQUIBOT, add_sweep_options, add_training_options, check_sweep_options, forward_stop_signals, job_log, load_run_info,
+    resume_flag, run_sweep, save_run_info, sh, train_overrides, training_seconds,
 )
+
+
+def sweep_jobs(args, work: Path) -> tuple[list, dict]:
+    """The jobs of the experiment (named by their ``run_info.json`` duration keys) and its runs
+    ``{(method, seed): run_dir}``; the work folder's layout: ``<task>_demos.zarr``, ``<method>_s<seed>/``."""
+    from equibot.sweep import Job, demos_done, evaluation_todo, training_done
+
+    data = work / f"{args.task}_demos.zarr"
+    # Demonstrations use every core a local instance has (jobs × cpus per job), one process per core.
+    demo_workers = max(1, args.jobs * args.cpus_per_job)
+    jobs = [Job("demos", ["equibot", "demos", "--task", args.task, "--num", str(args.demos), "--out", str(data),
+                          "--workers", str(demo_workers)],
+                job_log(work, "demos"), done=lambda: demos_done(data, args.demos), cpus=demo_workers)]
+    runs = {(m, s): work / f"{m}_s{s}" for m in args.methods for s in args.seeds}
+    for (m, s), run in runs.items():
+        name = f"{m}_s{s}"
+
+        def train_cmd(m=m, s=s, run=run):
+            return ["equibot", "train", "--task", args.task, "--method", m, "--data", str(data), "--run", str(run),
+                    "--seed", str(s), "--steps", str(args.steps), *resume_flag(run), *train_overrides(args, m)]
+
+        def eval_cmd(run=run):
+            todo = evaluation_todo(run, args.setups, args.episodes, args.checkpoints)
+            return ["equibot", "eval", "--run", str(run), "--setups", *todo, "--episodes", str(args.episodes),
+                    "--checkpoints", str(args.checkpoints), "--workers", str(args.eval_workers), "--videos", "2"]
+
+        # listed right after its training: a run is evaluated as soon as it is trained, so a core that
+        # finished its (short) DP runs evaluates them while EquiBot's longer run still trains on another
+        jobs.append(Job(f"train_{name}", train_cmd, job_log(work, f"train_{name}"), after=["demos"],
+                        done=lambda run=run: training_done(run, args.steps), cpus=args.cpus_per_job, gpus=args.gpus_per_job))
+        jobs.append(Job(f"eval_{name}", eval_cmd, job_log(work, f"eval_{name}"), after=[f"train_{name}"],
+                        done=lambda run=run: not evaluation_todo(run, args.setups, args.episodes, args.checkpoints),
+                        cpus=args.cpus_per_job))
+    return jobs, runs
 
 
 def main() -> None:
@@ -51,65 +87,28 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--checkpoints", type=int, default=1)
-    ap.add_argument("--jobs", type=int, default=2, help="training/evaluation processes at a time")
     ap.add_argument("--eval-workers", type=int, default=1,
                     help="simulator processes per evaluation (the policy runs batched in the evaluating process "
-                         "while they wait, so --jobs 1 --threads 2 --eval-workers 2 keeps both cores busy)")
-    add_threads_option(ap)
+                         "while they wait, so --jobs 1 --cpus-per-job 2 --eval-workers 2 keeps both cores busy)")
+    add_sweep_options(ap)
     args = ap.parse_args()
+    check_sweep_options(args)
     forward_stop_signals()
 
     out, work = Path(args.out), Path(args.work)
     out.mkdir(parents=True, exist_ok=True)
     work.mkdir(parents=True, exist_ok=True)
-    log = work / "log.txt"
     info_path = out / "run_info.json"
     info = load_run_info(info_path, vars(args))
     durations = info["durations_s"]
-    exe = EQUIBOT
 
     t0 = time.perf_counter()
-    data = work / f"{args.task}_demos.zarr"
-    # Demonstrations use every core the run was given (jobs × threads), one process per core.
-    demo_workers = max(1, args.jobs * args.threads)
-    sh(exe + ["demos", "--task", args.task, "--num", str(args.demos), "--out", str(data), "--workers", str(demo_workers)], log)
-    durations["demos"] = durations.get("demos", 0) + time.perf_counter() - t0
-
-    runs = {(m, s): work / f"{m}_s{s}" for m in args.methods for s in args.seeds}
-
-    def train(key):
-        m, s = key
-        run = runs[key]
-        t = time.perf_counter()
-        sh(exe + ["train", "--task", args.task, "--method", m, "--data", str(data), "--run", str(run), "--seed", str(s),
-                  "--steps", str(args.steps), *resume_flag(run), *train_overrides(args, m)], log, args.threads)
-        return key, time.perf_counter() - t
-
-    def evaluate(key):
-        run = runs[key]
-        todo = [st for st in args.setups if not (run / "eval" / f"{st}.json").exists()]
-        t = time.perf_counter()
-        if todo:
-            sh(exe + ["eval", "--run", str(run), "--setups", *todo, "--episodes", str(args.episodes),
-                      "--checkpoints", str(args.checkpoints), "--workers", str(args.eval_workers), "--videos", "2"], log, args.threads)
-        return key, time.perf_counter() - t
-
-    def train_then_evaluate(key):
-        # A run is evaluated as soon as it is trained, so a core that finished its (short) DP runs
-        # evaluates them while EquiBot's longer run still trains on the other.
-        _, dt_train = train(key)
-        _, dt_eval = evaluate(key)
-        return key, dt_train, dt_eval
-
-    with ThreadPoolExecutor(args.jobs) as pool:
-        for key, dt_train, dt_eval in pool.map(train_then_evaluate, runs):
-            name = f"{key[0]}_s{key[1]}"
-            durations[f"train_{name}"] = durations.get(f"train_{name}", 0) + dt_train
-            durations[f"eval_{name}"] = durations.get(f"eval_{name}", 0) + dt_eval
-            save_run_info(info_path, info)
+    jobs, runs = sweep_jobs(args, work)
+    run_sweep(jobs, args, info, info_path)
     info["training_s_from_metrics"] = {f"{m}_s{s}": training_seconds(run) for (m, s), run in runs.items()}
-    sh(exe + ["report", "--runs", *map(str, runs.values()), "--out", str(out), "--setups", *args.setups,
-              "--title", f"{args.task}: {args.demos} demos, {args.steps} steps, seeds {args.seeds}, {args.episodes} episodes/setup"], log)
+    sh(EQUIBOT + ["report", "--runs", *map(str, runs.values()), "--out", str(out), "--setups", *args.setups,
+                  "--title", f"{args.task}: {args.demos} demos, {args.steps} steps, seeds {args.seeds}, "
+                             f"{args.episodes} episodes/setup"], work / "log.txt")
     durations["total_this_invocation"] = time.perf_counter() - t0
     save_run_info(info_path, info)
     print((out / "results.md").read_text())
