@@ -31,10 +31,15 @@ def ray_local():
     ray = pytest.importorskip("ray", reason="the sweep extra (ray) is not installed: pip install 'equibot[sweep]'")
     # the jobs' commands run `python -m equibot.cli` / this package from the workers: same import path
     src = str(Path(__file__).resolve().parents[1] / "src")
-    os.environ["PYTHONPATH"] = os.pathsep.join(p for p in [src, os.environ.get("PYTHONPATH", "")] if p)
+    before = os.environ.get("PYTHONPATH")
+    os.environ["PYTHONPATH"] = os.pathsep.join(p for p in [src, before or ""] if p)
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, object_store_memory=80 * 1024**2)
     yield ray
     ray.shutdown()
+    if before is None:
+        os.environ.pop("PYTHONPATH", None)
+    else:
+        os.environ["PYTHONPATH"] = before
 
 
 def stamp(path: Path, seconds: float = 0.0, code: int = 0) -> list[str]:
@@ -169,9 +174,11 @@ def _fake_trained_run(run: Path, steps: int, saved_step: int, ckpts: list[int]) 
 def test_training_done(tmp_path):
     _fake_trained_run(tmp_path / "done", 100, 100, [20, 100])
     _fake_trained_run(tmp_path / "half", 100, 40, [20, 40])
+    _fake_trained_run(tmp_path / "unsaved", 100, 80, [20, 100])  # stopped after its last checkpoint, before the state
     assert training_done(tmp_path / "done", 100)
     assert not training_done(tmp_path / "done", 200)  # extended: more steps asked for
     assert not training_done(tmp_path / "half", 100)
+    assert not training_done(tmp_path / "unsaved", 100)
     assert not training_done(tmp_path / "missing", 100)
 
 

@@ -58,7 +58,7 @@ STOP_GRACE_S = 120.0
 
 
 class SweepUnavailable(RuntimeError):
-    """Ray is not installed; the message says how to install it."""
+    """Ray is not installed, or the cluster cannot be reached; the message says what to do."""
 
 
 class SweepStopped(RuntimeError):
@@ -188,9 +188,13 @@ def _run_command(cmd: Sequence[str], log: str, cpus: float, gpus: float) -> tupl
                     continue
         except BaseException:  # KeyboardInterrupt from ray.cancel, or the worker exiting
             proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout=STOP_GRACE_S)
-            except subprocess.TimeoutExpired:
+            deadline = time.monotonic() + STOP_GRACE_S
+            while proc.poll() is None and time.monotonic() < deadline:
+                try:  # a repeated cancel must not cut short the command's saving
+                    proc.wait(timeout=0.5)
+                except (subprocess.TimeoutExpired, KeyboardInterrupt):
+                    pass
+            if proc.poll() is None:
                 proc.kill()
                 proc.wait()
             raise
@@ -256,7 +260,8 @@ def run_jobs(jobs: Sequence[Job], *, address: str | None = None, num_cpus: int |
 
     Raises:
         ValueError: repeated job names, an unknown name in ``after``, or a cycle.
-        SweepUnavailable: Ray is not installed and some job is not done.
+        SweepUnavailable: some job is not done and Ray is not installed, or the cluster at
+            ``address`` cannot be reached.
         SweepStopped: SIGINT or SIGTERM arrived; the running jobs were stopped (after their commands exited).
     """
     _check_graph(jobs)
@@ -310,10 +315,16 @@ def run_jobs(jobs: Sequence[Job], *, address: str | None = None, num_cpus: int |
     previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)} if on_main else None
     try:
         if started_here:
-            if address is not None:
-                ray.init(address=address, include_dashboard=False, log_to_driver=False)
-            else:
-                ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False)
+            try:
+                if address is not None:
+                    ray.init(address=address, include_dashboard=False, log_to_driver=False)
+                else:  # "local": a new instance even where RAY_ADDRESS names a cluster
+                    ray.init(address="local", num_cpus=num_cpus, include_dashboard=False, log_to_driver=False)
+            except (ConnectionError, RuntimeError, ValueError) as e:
+                where = f"the Ray cluster at {address!r}" if address else "a local Ray instance"
+                hint = ("start the cluster first (`ray start --head` on its head node) or leave --address out "
+                        "for a local instance") if address else "see the error above"
+                raise SweepUnavailable(f"could not start or reach {where}: {e}; {hint}") from None
         if on_main:
             for s in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(s, stop)
