@@ -320,10 +320,11 @@ def run_jobs(jobs: Sequence[Job], *, address: str | None = None, num_cpus: int |
                     ray.init(address=address, include_dashboard=False, log_to_driver=False)
                 else:  # "local": a new instance even where RAY_ADDRESS names a cluster
                     ray.init(address="local", num_cpus=num_cpus, include_dashboard=False, log_to_driver=False)
-            except (ConnectionError, RuntimeError, ValueError) as e:
+            except Exception as e:  # Ray raises ConnectionError, RuntimeError or a bare Exception
                 where = f"the Ray cluster at {address!r}" if address else "a local Ray instance"
                 hint = ("start the cluster first (`ray start --head` on its head node) or leave --address out "
-                        "for a local instance") if address else "see the error above"
+                        "for a local instance") if address else ("Ray allows its processes 30 s to start, which an "
+                                                                 "overloaded machine can miss: run it again when the machine is less busy")
                 raise SweepUnavailable(f"could not start or reach {where}: {e}; {hint}") from None
         if on_main:
             for s in (signal.SIGINT, signal.SIGTERM):
