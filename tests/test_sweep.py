@@ -19,7 +19,7 @@ from types import SimpleNamespace
 import pytest
 
 from equibot.sweep import (
-    Job, SweepStopped, SweepUnavailable, _argv, demos_done, evaluation_todo, job_env, run_jobs, training_done,
+    Job, SweepStopped, SweepUnavailable, _argv, demos_done, evaluation_todo, job_env, log_tail, run_jobs, training_done,
 )
 
 PY = sys.executable
@@ -110,6 +110,13 @@ def test_nothing_to_do_needs_no_ray(tmp_path, monkeypatch):
     assert [r.status for r in run_jobs(done, progress=None).results] == ["skipped", "skipped"]
     with pytest.raises(SweepUnavailable, match=r"equibot\[sweep\]"):
         run_jobs(done + [Job("c", ["false"], tmp_path / "c.log", after=["b"])], progress=None)
+
+
+def test_log_tail_shows_a_progress_bar_as_the_terminal_does(tmp_path):
+    (tmp_path / "x.log").write_text("$ cmd\ntrain: 1/3\rtrain: 2/3\rtrain: 3/3\r\nerror: the cause\n\n")
+    assert log_tail(tmp_path / "x.log") == "$ cmd\ntrain: 3/3\nerror: the cause"
+    assert log_tail(tmp_path / "x.log", lines=1) == "error: the cause"
+    assert log_tail(tmp_path / "missing.log") == ""
 
 
 def test_bad_graphs_are_refused(tmp_path):

@@ -150,12 +150,14 @@ def job_env(cpus: float, gpus: float, base: dict[str, str] | None = None) -> dic
 
 
 def log_tail(log: Path, lines: int = 20) -> str:
-    """The last ``lines`` lines of ``log`` ("" when it does not exist)."""
+    """The last ``lines`` lines of ``log`` ("" when it does not exist), each as a terminal shows it:
+    a progress bar redrawn with carriage returns is its last state."""
     try:
-        text = Path(log).read_text(errors="replace")
+        text = Path(log).read_bytes().decode(errors="replace")  # bytes: read_text would turn each \r into a line
     except OSError:
         return ""
-    return "\n".join(text.splitlines()[-lines:])
+    shown = [line.rstrip("\r").rsplit("\r", 1)[-1] for line in text.split("\n")]
+    return "\n".join([x for x in shown if x.strip()][-lines:])
 
 
 def _argv(cmd: Sequence[str]) -> list[str]:
