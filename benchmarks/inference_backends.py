@@ -1,7 +1,7 @@
 r"""Batch-1 action-chunk latency of each inference back-end, side by side in one process.
 
-Every back-end of ``policy.optimize_for_inference`` (and, where given, the few-column kernel) runs
-on its own copy of the same policy (random weights, seed 0), the variants interleaved round by
+Every back-end of ``policy.optimize_for_inference`` (``fewcol``: the hand-written CPU kernel of
+:mod:`equibot.kernels.fewcol`) runs on its own copy of the same policy (random weights, seed 0), the variants interleaved round by
 round so that the machine's drift affects them alike; the table reports medians with min–max.
 Each row also reports what it computed: the chunk's relative difference from the fp32 eager
 policy's on the same observation and noise (``rel. diff vs fp32``), and its rotation-equivariance
@@ -10,13 +10,12 @@ Policy is not equivariant, its row is the control). A row whose difference excee
 or is not finite is marked **wrong** and its time is not to be read as a result. Example::
 
     python benchmarks/inference_backends.py --threads 1 --rounds 4 --warmup 1 --policies equibot dp \
-        --variants eager fewcol onnxruntime bf16 compile --out benchmarks/results-inference-backends.md
+        --variants eager fewcol onnxruntime compile --out benchmarks/results-inference-backends.md
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import copy
 import os
 import statistics
@@ -39,37 +38,18 @@ def _policy(name: str, config: str, scheduler: str, steps: int):
     return DiffusionPolicy(DiffusionPolicyConfig.preset(config, **kw)).eval()
 
 
-@contextlib.contextmanager
-def _fewcol_scope():
-    from equibot.nn import fewcol
-
-    fewcol.enable()
-    try:
-        yield
-    finally:
-        fewcol.disable()
-
-
 def make_variant(base, variant: str):
-    """A copy of ``base`` set up for ``variant`` and the function that runs one chunk with it."""
+    """A copy of ``base`` set up for ``variant`` (``policy.optimize_for_inference``) and the
+    function that runs one chunk with it."""
     import torch
 
     policy = copy.deepcopy(base)
-    fewcol = None
-    if variant == "fewcol":
-        from equibot.nn import fewcol
-    elif variant != "eager":
+    if variant != "eager":
         policy.optimize_for_inference(variant)
 
     def run(obs, noise):
-        if fewcol is not None:
-            fewcol.enable()
-        try:
-            with torch.no_grad():
-                return policy.predict_action_chunk(obs, initial_noise=noise)
-        finally:
-            if fewcol is not None:
-                fewcol.disable()
+        with torch.no_grad():
+            return policy.predict_action_chunk(obs, initial_noise=noise)
 
     return policy, run
 
@@ -109,7 +89,7 @@ def main() -> None:
             variants[v] = (policy, run, setup)
         checks = {}
         for v, (policy, run, _) in variants.items():
-            checks[v] = check_chunk(policy, base, context=_fewcol_scope if v == "fewcol" else contextlib.nullcontext)
+            checks[v] = check_chunk(policy, base)
         obs, noise = chunk_inputs(base)[:2]
         times = {v: [] for v in variants}
         for r in range(args.warmup + args.rounds):

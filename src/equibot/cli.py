@@ -580,9 +580,10 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--independent-noise", action="store_true",
                    help="do not rotate the diffusion noise with a rotated scene (by default it is, which pairs each "
                         "rotated episode with the same seed's original one and changes no method's score distribution)")
-    e.add_argument("--backend", default="eager", choices=["eager", "bf16", "compile", "onnxruntime"],
+    e.add_argument("--backend", default="eager", choices=["eager", "bf16", "compile", "onnxruntime", "fewcol"],
                    help="where the policies' noise-prediction network runs (policy.optimize_for_inference; "
-                        "onnxruntime needs the onnx extra)")
+                        "onnxruntime needs the onnx extra; fewcol, the hand-written batch-1 CPU kernel, needs an "
+                        "x86-64 CPU with AVX2/FMA, a C compiler and one torch thread)")
     e.set_defaults(func=cmd_eval)
 
     r = sub.add_parser("report", help="aggregate evaluated runs into results.json, a markdown table and a bar chart")

@@ -56,7 +56,7 @@ def load_for_inference(directory, backend: str = "eager", map_location="cpu", **
     """A saved policy ready to act: loaded (:func:`equibot.policies.load_policy`, with the same
     sampling ``config_overrides``), in eval mode, its noise-prediction network on ``backend``
     (:meth:`~equibot.policies.base.DiffusionPolicyBase.optimize_for_inference`: ``"eager"``,
-    ``"bf16"``, ``"compile"`` or ``"onnxruntime"``). What the evaluation (``equibot eval
+    ``"bf16"``, ``"compile"``, ``"onnxruntime"`` or ``"fewcol"``). What the evaluation (``equibot eval
     --backend``) and a robot's control loop load."""
     from .policies import load_policy
 

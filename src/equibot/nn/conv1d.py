@@ -17,8 +17,6 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from . import fewcol
-
 
 def weight_matmul(weight: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     """``weight`` [O, K] @ ``x`` [K, N] (few columns N at batch 1).
@@ -29,7 +27,7 @@ def weight_matmul(weight: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     """
     if torch.compiler.is_exporting():
         return F.linear(x.t(), weight).t()
-    return fewcol.matmul(weight, x)
+    return weight @ x
 
 
 def _tap_ranges(length: int, k: int, stride: int, pad: int) -> tuple[int, list[tuple[int, int, int]]]:
@@ -94,11 +92,7 @@ def im2col(x: torch.Tensor, k: int, stride: int = 1, pad: int = 0) -> torch.Tens
         return taps.permute(1, 2, 0, 3, 4).reshape(x.shape[1] * k, -1)
     if torch.compiler.is_compiling() or not (x.requires_grad and torch.is_grad_enabled()):
         # Compiled, the plain unfold is fused and its backward derived; without a gradient for x
-        # (inference, or an input that is data) it is fewer operations than the tap loop, and with
-        # the few-column kernel enabled one C pass (the strided copy of unfold is slow for L = 4..16).
-        cols = fewcol.im2col(x, k, stride, pad)
-        if cols is not None:
-            return cols
+        # (inference, or an input that is data) it is fewer operations than the tap loop.
         c = x.shape[1]
         windows = F.pad(x, (pad, pad)).unfold(-1, k, stride)  # [B, C, D, L', k]
         return windows.permute(1, 4, 0, 2, 3).reshape(c * k, -1)
@@ -118,14 +112,10 @@ class GemmConv1d(nn.Conv1d):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         out_ch, in_ch, k = self.weight.shape
-        if self.stride[0] == 1:
-            fast = fewcol.conv1d_same(x[:, :, None], self.weight, self.padding[0])  # batch-1 inference with fewcol
-            if fast is not None:
-                return fast[:, :, 0] if self.bias is None else fast[:, :, 0] + self.bias[:, None]
         b = x.shape[0]
         cols = im2col(x[:, :, None], k, self.stride[0], self.padding[0])  # [C*k, B*L']
         weight = self.weight.reshape(out_ch, in_ch * k)
-        if fewcol.eligible(weight, cols) or torch.compiler.is_exporting():
+        if torch.compiler.is_exporting():
             out = weight_matmul(weight, cols)
             out = out if self.bias is None else out + self.bias[:, None]
         else:
@@ -152,7 +142,7 @@ def conv_transpose1d(x: torch.Tensor, weight: torch.Tensor, stride: int, pad: in
     full = (length - 1) * stride + k
     left = weight.reshape(c, out_ch * k).t()
     right = x.transpose(0, 1).reshape(c, b * d * length)
-    if weight_t is not None and not fewcol.eligible(left, right):
+    if weight_t is not None:
         left = weight_t
     z = weight_matmul(left, right)  # [O*k, B*D*L]
     z = z.view(out_ch, k, b, d, length)

@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import torch
 
-from . import fewcol
-
 
 def knn(points: torch.Tensor, k: int, max_chunk_bytes: int = 64 * 2**20) -> torch.Tensor:
     """Indices of the k nearest neighbours of every point, self included: [B, N, 3] -> [B, N, k]."""
@@ -19,9 +17,6 @@ def knn(points: torch.Tensor, k: int, max_chunk_bytes: int = 64 * 2**20) -> torc
     b, n, _ = points.shape
     if n < k:
         raise ValueError(f"point cloud has {n} points, but the kNN graph needs at least k={k}")
-    fast = fewcol.knn(points, k)  # in C when equibot.nn.fewcol is enabled (inference, one thread)
-    if fast is not None:
-        return fast
     with torch.no_grad():
         # Per query q the ranking of ||q - p||² equals that of ||p||² - 2 q·p (||q||² is the same for
         # every p): one product of [q, 1] with [-2p, ||p||²] gives it, with no extra pass.

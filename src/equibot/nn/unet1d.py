@@ -20,7 +20,6 @@ from typing import Sequence, Union
 import torch
 from torch import nn
 
-from . import fewcol
 from .conv1d import GemmConv1d, GemmConvTranspose1d
 
 __all__ = [
@@ -262,7 +261,7 @@ class ConditionalUnet1D(nn.Module):
         t = torch.as_tensor(timesteps, device=global_cond.device).to(global_cond.dtype).repeat_interleave(b)
         cond = self._cond(t, global_cond.repeat(k, 1))  # [K*B, dsed + G]
         # cond_encoder = (Mish, Linear): the Linear reads its weights once for all K steps' rows
-        per_block = [fewcol.linear(blk.cond_encoder[1], blk.cond_encoder[0](cond)) for blk in self._blocks()]
+        per_block = [blk.cond_encoder(cond) for blk in self._blocks()]
         return [[e[i * b:(i + 1) * b] for e in per_block] for i in range(k)]
 
     def forward(

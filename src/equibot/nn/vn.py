@@ -13,7 +13,7 @@ reference code (linear layers with scalar->vector gating and learned-direction v
 the learned-direction VN nonlinearity); parameter names follow it too, so reference checkpoints map 1:1.
 
 This module is the definition. :mod:`equibot.nn.vn_fused` computes the same functions faster or in
-less memory (hand-written backwards, chunked fused layers, batch-1 inference shortcuts); it is used
+less memory (hand-written backwards, chunked fused layers, inference without autograd's per-call cost); it is used
 while the switch :func:`set_fused` is on (the default), and ``tests/test_vn_fused.py`` checks that
 both give the same values and gradients.
 """
@@ -78,8 +78,6 @@ def _channel_matmul(weight: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
 
 def _linear_on_channels(layer: nn.Linear, s: torch.Tensor) -> torch.Tensor:
     """An ``nn.Linear`` applied to the channel axis (dim 1) of ``s`` [B, C, *rest]."""
-    if s.dim() == 2 and _use_fused():
-        return _fused.linear(layer, s)
     return layer(s.movedim(1, -1)).movedim(-1, 1)
 
 
@@ -291,10 +289,6 @@ class VecDownsample1d(nn.Module):
         out_ch, in_ch, k = weight.shape
         if k == 1 and self.conv.stride[0] == 1 and self.conv.padding[0] == 0:
             return _channel_matmul(weight[:, :, 0], x)
-        if self.conv.stride[0] == 1 and _use_fused():
-            fast = _fused.conv1d_same(x, weight, self.conv.padding[0])  # batch-1 inference with fewcol enabled
-            if fast is not None:
-                return fast
         b = x.shape[0]
         cols = im2col(x, k, self.conv.stride[0], self.conv.padding[0])  # [C*k, B*3*L']
         length = cols.shape[1] // (3 * b)
@@ -325,7 +319,7 @@ class VecConv1dBlock(nn.Module):
     No GroupNorm: a norm over channels and time would not commute with rotation of the vectors.
     ``forward(x, film=None)``: x [B, C_in, 3, L] -> [B, C_out, 3, L]; ``film = (bias [B, C_out, 3],
     scale [B, C_out] or None)`` applies the U-Net's vector FiLM ``scale · out + bias`` to the
-    output (fused with the nonlinearity on the few-column kernel where :mod:`equibot.nn.fewcol` is enabled).
+    output.
     """
 
     def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 3):
@@ -342,10 +336,6 @@ class VecConv1dBlock(nn.Module):
         q = conv(x)
         k = act.lin_dir(q)[0]
         bias, scale = film
-        if _use_fused():
-            out = _fused.film_activation(q, k, act.act, scale, bias)
-            if out is not None:
-                return out
         out = vn_activation(q, k, act.act)
         return (out if scale is None else scale[:, :, None, None] * out) + bias[..., None]
 

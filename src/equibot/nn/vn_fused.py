@@ -13,9 +13,7 @@ rounding, values and gradients (``tests/test_vn_fused.py``, float64):
   neighbours, from each edge's Gram matrix, in cache-sized chunks, without materialising the
   [B, C_out, 3, N, k] tensors (forward and backward);
 * :func:`point_lin_act`: a per-point VN linear layer + nonlinearity and its mean over points, a
-  few clouds at a time, keeping only its input for backward;
-* batch-1 inference shortcuts on the opt-in few-column kernel (:mod:`equibot.nn.fewcol`), where it
-  is enabled: :func:`linear`, :func:`conv1d_same`, :func:`film_activation`.
+  few clouds at a time, keeping only its input for backward.
 """
 
 from __future__ import annotations
@@ -24,9 +22,7 @@ from typing import Callable
 
 import torch
 import torch.nn.functional as F
-from torch import nn
 
-from . import fewcol
 from .vn import NORM_EPS, _xyz_dot
 
 
@@ -81,30 +77,10 @@ def _vn_activation_grads(q: torch.Tensor, k: torch.Tensor, grad: torch.Tensor, a
 def vn_activation(q: torch.Tensor, k: torch.Tensor, act: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:
     """:func:`equibot.nn.vn.vn_activation` through :class:`_VNActivation` when a gradient is needed;
     at inference the same arithmetic without the autograd Function's per-call cost (about 0.1 ms,
-    which at batch 1 is as much as the arithmetic itself), in one C pass if fewcol is enabled."""
+    which at batch 1 is as much as the arithmetic itself)."""
     if not (torch.is_grad_enabled() and (q.requires_grad or k.requires_grad)):
-        fused = fewcol.vn_activation(q, k, act, NORM_EPS)
-        return fused if fused is not None else torch.addcmul(q, _vn_coefficient(q, k, act), k)
+        return torch.addcmul(q, _vn_coefficient(q, k, act), k)
     return _VNActivation.apply(q, k, act)
-
-
-def linear(layer: nn.Linear, s: torch.Tensor) -> torch.Tensor:
-    """``layer(s)`` for s [B, C] (on the few-column kernel where it is enabled and eligible)."""
-    return fewcol.linear(layer, s)
-
-
-def conv1d_same(x: torch.Tensor, weight: torch.Tensor, pad: int) -> torch.Tensor | None:
-    """A length-keeping bias-free convolution of x [1, C, 3, L] at inference on the few-column
-    kernel, or None (use the reference path)."""
-    return fewcol.conv1d_same(x, weight, pad)
-
-
-def film_activation(q: torch.Tensor, k: torch.Tensor, act, scale: torch.Tensor | None, bias: torch.Tensor) -> torch.Tensor | None:
-    """``scale · vn_activation(q, k, act) + bias`` at inference in one pass of the few-column
-    kernel's helpers, or None (use the reference path)."""
-    if torch.is_grad_enabled() and (q.requires_grad or k.requires_grad):
-        return None
-    return fewcol.vn_activation(q, k, act, NORM_EPS, scale, bias)
 
 
 def _act_with_derivative(act: Callable[[torch.Tensor], torch.Tensor], p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -370,16 +346,7 @@ def point_lin_act(
     flat = y.reshape(b, c, 3, -1).contiguous()
     dtype = torch.promote_types(flat.dtype, w.dtype)
     chunk = max(1, (chunk_elems or POINT_CHUNK_ELEMS) // (w.shape[0] * flat[0, 0].numel()))
-    inference = not (torch.is_grad_enabled() and (y.requires_grad or w.requires_grad or w_dir.requires_grad))
     with torch.autocast(y.device.type, enabled=False):
         flat, w, w_dir, bias = flat.to(dtype), w.to(dtype), w_dir.to(dtype), None if bias is None else bias.to(dtype)
-        if inference and fewcol.enabled():
-            # The same chunks without the autograd Function, the nonlinearity in one C pass per chunk.
-            out = flat.new_empty(b, w.shape[0], *flat.shape[2:])
-            for s in range(0, b, chunk):
-                q, k = _PointLinAct._qk(flat[s : s + chunk], w, w_dir, None if bias is None else bias[s : s + chunk])
-                if fewcol.vn_activation(q, k, act, NORM_EPS, out=out[s : s + chunk]) is None:
-                    torch.addcmul(q, _vn_coefficient(q, k, act), k, out=out[s : s + chunk])
-            return out.view(b, -1, *y.shape[2:]), out.mean(-1)
         out, pooled = _PointLinAct.apply(flat, w, w_dir, bias, act, chunk)
     return out.view(b, -1, *y.shape[2:]), pooled

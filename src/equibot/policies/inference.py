@@ -20,19 +20,26 @@ Back-ends (``BACKENDS``):
 * ``"onnxruntime"``: the FiLM pass and the denoising step exported to ONNX (``torch.onnx.export``)
   and run by ONNX Runtime's CPU provider with as many threads as torch uses. Each distinct set of
   input shapes (batch size, number of inference steps) is exported once, on first use. Needs the
-  ``onnx`` extra (``pip install equibot[onnx]``).
+  ``onnx`` extra (``pip install equibot[onnx]``);
+* ``"fewcol"``: the network's layers swapped for ones that run batch-1 products and the VN
+  nonlinearity on the hand-written AVX2 CPU kernel of :mod:`equibot.kernels.fewcol` (torch custom
+  ops ``torch.ops.equibot_fewcol.*``; see :mod:`equibot.kernels.fewcol_modules`). Needs an x86-64
+  CPU with AVX2/FMA and a C compiler (the ``fewcol`` extra); choosing it elsewhere raises a
+  RuntimeError naming what is missing. A call runs on the kernel only with gradients off, one torch
+  thread, float32 on CPU and few columns (batch 1); any other call runs the layers' torch code.
 """
 
 from __future__ import annotations
 
 import io
+import warnings
 from typing import Any
 
 import torch
 from torch import nn
 from torch.utils._pytree import tree_flatten, tree_map, tree_unflatten
 
-BACKENDS = ("eager", "bf16", "compile", "onnxruntime")
+BACKENDS = ("eager", "bf16", "compile", "onnxruntime", "fewcol")
 
 
 def cast_floats(tree: Any, dtype: torch.dtype) -> Any:
@@ -163,9 +170,29 @@ class OnnxRuntimeBackend(EagerBackend):
         return self._session(key, _Step(policy, keys, spec), args, names)[0]
 
 
+class FewcolBackend(EagerBackend):
+    """The network's layers on the few-column CPU kernel (swapped in place, same parameters)."""
+
+    name = "fewcol"
+
+    def __init__(self):
+        from equibot.kernels import fewcol
+
+        fewcol.check_available()  # fail when the back-end is chosen: no AVX2, no C compiler
+
+    def install(self, policy) -> None:
+        from equibot.kernels import fewcol_modules
+
+        if torch.get_num_threads() != 1:
+            warnings.warn(f"the fewcol backend's kernel is single-threaded and runs only with torch.set_num_threads(1); "
+                          f"with {torch.get_num_threads()} threads the network keeps its torch paths", stacklevel=3)
+        fewcol_modules.install(policy.noise_pred_net)
+
+
 def make_backend(name: str):
     """A back-end object by name (see ``BACKENDS``)."""
-    table = {"eager": EagerBackend, "bf16": BF16Backend, "compile": CompileBackend, "onnxruntime": OnnxRuntimeBackend}
+    table = {"eager": EagerBackend, "bf16": BF16Backend, "compile": CompileBackend, "onnxruntime": OnnxRuntimeBackend,
+             "fewcol": FewcolBackend}
     if name not in table:
         raise ValueError(f"backend must be one of {BACKENDS}, got {name!r}")
     return table[name]()

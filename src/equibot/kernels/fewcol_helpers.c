@@ -1,7 +1,8 @@
-/* C helpers of equibot.nn.fewcol: the elementwise work around the few-column products of
-   batch-1 inference (im2col, the VN nonlinearity with the U-Net's FiLM, the encoder's kNN).
-   Compiled together with the generated product kernel (fewcol.py) into one library; every
-   function has a torch twin that the tests compare it with (tests/test_fewcol.py).
+/* C helpers of equibot.kernels.fewcol: the elementwise work around the few-column products of
+   batch-1 inference (im2col, the VN nonlinearity with the U-Net's FiLM). Compiled together with
+   the generated product kernel (fewcol.py) into one library; each is the body of a torch custom
+   op (torch.ops.equibot_fewcol.*) with a torch twin that the tests compare it with
+   (tests/test_fewcol.py).
    Tensor layouts are stated per function; all arrays are contiguous float32 unless said. */
 
 #include <immintrin.h>
@@ -48,51 +49,6 @@ void equibot_im2col_taps(const float* x, float* cols, int64_t C, int64_t M, int6
     else { memset(out, 0, a * sizeof(float)); memcpy(out + a, x, (total - a) * sizeof(float)); }
     if (s > 0) for (int64_t r0 = 0; r0 < total; r0 += L) for (int64_t t = L - s; t < L; ++t) out[r0 + t] = 0.0f;
     if (s < 0) for (int64_t r0 = 0; r0 < total; r0 += L) for (int64_t t = 0; t < a; ++t) out[r0 + t] = 0.0f;
-  }
-}
-
-/* k nearest neighbours of every point of each cloud, self first, then ascending |p|^2 - 2 q.p
-   (the ranking of |q - p|^2): points [B, N, 3] (contiguous) -> idx [B, N, k] (int64). work holds
-   4N floats (the cloud as separate x, y, z, |p|^2 arrays, so the distance loop vectorises) + N. */
-void equibot_knn(const float* points, int64_t* idx, int64_t B, int64_t N, int64_t k, float* work) {
-  float *px = work, *py = px + N, *pz = py + N, *sq = pz + N, *d = sq + N;
-  float best[64]; int64_t arg[64];
-  for (int64_t b = 0; b < B; ++b) {
-    const float* p = points + b * N * 3;
-    for (int64_t j = 0; j < N; ++j) {
-      px[j] = p[3 * j]; py[j] = p[3 * j + 1]; pz[j] = p[3 * j + 2];
-      sq[j] = px[j] * px[j] + py[j] * py[j] + pz[j] * pz[j];
-    }
-    for (int64_t i = 0; i < N; ++i) {
-      const float qx = -2.0f * px[i], qy = -2.0f * py[i], qz = -2.0f * pz[i];
-      for (int64_t j = 0; j < N; ++j) d[j] = sq[j] + qx * px[j] + qy * py[j] + qz * pz[j];
-      d[i] = INFINITY;  /* the point itself is listed first, below */
-      int64_t m = 0;  /* the m best of d[j], j != i, sorted ascending, at most k - 1 */
-      float worst = k > 1 ? INFINITY : -INFINITY;  /* a candidate must be below this */
-      for (int64_t j0 = 0; j0 < N; j0 += 8) {
-        /* eight distances per compare; after the first few, almost no block has a candidate */
-        int mask;
-        if (j0 + 8 <= N) {
-          mask = _mm256_movemask_ps(_mm256_cmp_ps(_mm256_loadu_ps(d + j0), _mm256_set1_ps(worst), _CMP_LT_OQ));
-        } else {
-          mask = 0;
-          for (int64_t j = j0; j < N; ++j) mask |= (d[j] < worst) << (j - j0);
-        }
-        while (mask) {
-          const int64_t j = j0 + __builtin_ctz(mask);
-          mask &= mask - 1;
-          const float v = d[j];
-          if (!(v < worst)) continue;  /* the bar rose since the compare */
-          int64_t s = m < k - 1 ? m++ : m - 1;
-          while (s > 0 && best[s - 1] > v) { best[s] = best[s - 1]; arg[s] = arg[s - 1]; --s; }
-          best[s] = v; arg[s] = j;
-          if (m == k - 1) worst = best[m - 1];
-        }
-      }
-      int64_t* out = idx + (b * N + i) * k;
-      out[0] = i;
-      for (int64_t s = 0; s < k - 1; ++s) out[s + 1] = arg[s];
-    }
   }
 }
 
