@@ -39,8 +39,8 @@ from _common import check_chunk, cpu_description, publish_table
 
 CONFIGS = {"reference": "reference", "cpu": "cpu"}
 # dtype -> policy.optimize_for_inference back-end (inference kinds only)
-BACKEND_DTYPES = {"bf16-net": "bf16", "onnxruntime": "onnxruntime", "compile-frozen": "compile"}
-INFERENCE_ONLY = (*BACKEND_DTYPES, "fp32+fewcol")
+BACKEND_DTYPES = {"bf16-net": "bf16", "onnxruntime": "onnxruntime", "compile-frozen": "compile", "fp32+fewcol": "fewcol"}
+INFERENCE_ONLY = tuple(BACKEND_DTYPES)
 # largest relative difference from the fp32 eager chunk that a row may have and still be a result
 TOLERANCE = 1e-2
 
@@ -115,10 +115,6 @@ def run_job(job: dict) -> dict:
         policy.optimize_for_inference(BACKEND_DTYPES[job["dtype"]])
     if job["dtype"].endswith("+compile"):
         policy.compile_networks()  # compiles during the warm-up runs
-    if job["dtype"] == "fp32+fewcol":
-        from equibot.nn import fewcol
-
-        fewcol.enable()  # batch-1 products on the few-column kernel (built before the timed runs)
     out: dict = {"params": sum(p.numel() for p in policy.parameters())}
     times = []
     if job["kind"] == "train":
@@ -175,17 +171,6 @@ def run_job(job: dict) -> dict:
             if i >= job["warmup"]:
                 times.append(time.perf_counter() - t0)
         context = lambda: _autocast(job["dtype"])  # noqa: E731
-        if job["dtype"] == "fp32+fewcol":  # the kernel for the checked policy only, not for the reference
-            fewcol.disable()
-
-            @contextlib.contextmanager
-            def context():
-                fewcol.enable()
-                try:
-                    yield
-                finally:
-                    fewcol.disable()
-
         if job["dtype"] not in BACKEND_DTYPES:
             torch.manual_seed(0)
             reference = _policy(job["policy"], job["config"], **overrides).eval()
@@ -221,8 +206,8 @@ def main() -> None:
                     choices=["fp32", "bf16", "fp32+compile", "bf16+compile", *INFERENCE_ONLY],
                     help="bf16 = autocast; +compile = the networks compiled with torch.compile (compilation happens "
                          "in the warm-up runs); inference kinds only: bf16-net, onnxruntime and compile-frozen = "
-                         "policy.optimize_for_inference('bf16' / 'onnxruntime' / 'compile'), fp32+fewcol = batch-1 "
-                         "products on equibot.nn.fewcol's kernel")
+                         "policy.optimize_for_inference('bf16' / 'onnxruntime' / 'compile'), fp32+fewcol = "
+                         "policy.optimize_for_inference('fewcol'), the batch-1 CPU kernel")
     ap.add_argument("--kinds", nargs="+", default=["train32", "train8", "ddim8", "ddpm100"],
                     choices=["train32", "train8", "ddim8", "ddpm100"])
     ap.add_argument("--out", help="also write the markdown table to this file")

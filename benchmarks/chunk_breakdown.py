@@ -3,7 +3,8 @@
 For each policy (reference configuration, DDIM-8 by default, one thread) this runs whole chunks and
 attributes their wall time to the encoder (``_encode``), the FiLM pass (``_prepare_sampling``), the
 denoising steps (``_predict_noise``) and the rest (scheduler, normalisation, checks), and, with
-``--fewcol``, the time spent inside the few-column kernel's products by their column count. The
+``--fewcol`` (``policy.optimize_for_inference("fewcol")``), the time spent inside the kernel's
+products by their column count. The
 attribution wraps those methods and the kernel's entry point, which costs a few microseconds per
 call. Example (what benchmarks/README.md quotes)::
 
@@ -27,26 +28,28 @@ def main() -> None:
     ap.add_argument("--policies", nargs="+", default=["equibot", "dp"], choices=["equibot", "dp"])
     ap.add_argument("--steps", type=int, default=8, help="DDIM inference steps")
     ap.add_argument("--repeats", type=int, default=7)
-    ap.add_argument("--fewcol", action="store_true", help="enable equibot.nn.fewcol (needs one thread and a C compiler)")
+    ap.add_argument("--fewcol", action="store_true", help="the fewcol inference backend (needs an AVX2 CPU and a C compiler)")
     ap.add_argument("--out", help="also write the markdown table to this file")
     args = ap.parse_args()
 
     import torch
 
     from equibot import DiffusionPolicy, DiffusionPolicyConfig, EquiBotConfig, EquiBotPolicy
-    from equibot.nn import fewcol
+    from equibot.kernels import fewcol
     from equibot.runtime import retain_freed_memory
 
     retain_freed_memory()  # as the trainer and bench_policies.py do
     torch.set_num_threads(1)
     if args.fewcol:
-        fewcol.enable()
-    kernel = fewcol._state["lib"]
+        fewcol.check_available()
+    kernel = fewcol._state["lib"] and fewcol._state["lib"]["matmul"]
     builders = {"equibot": (EquiBotConfig, EquiBotPolicy), "dp": (DiffusionPolicyConfig, DiffusionPolicy)}
     rows = []
     for name in args.policies:
         config_cls, policy_cls = builders[name]
         policy = policy_cls(config_cls.preset("reference", noise_scheduler="ddim", num_inference_steps=args.steps)).eval()
+        if args.fewcol:
+            policy.optimize_for_inference("fewcol")
         cfg = policy.config
         gen = torch.Generator().manual_seed(0)
         obs = {"pc": torch.randn(1, cfg.obs_horizon, cfg.num_points, 3, generator=gen),
@@ -65,14 +68,14 @@ def main() -> None:
 
         for part in ("_encode", "_prepare_sampling", "_predict_noise"):
             setattr(policy, part, timed(getattr(policy, part), part))
-        if args.fewcol:  # fewcol._state["lib"]: {panel rows: the C product for that panel shape}
+        if args.fewcol:  # fewcol._state["lib"]["matmul"]: {panel rows: the C product for that panel shape}
             def kernel_timed(fn):
                 def call(p, x, y, n_panels, k, n, o):
                     start = time.perf_counter()
                     fn(p, x, y, n_panels, k, n, o)
                     spent[f"kernel, {n} columns"] += time.perf_counter() - start
                 return call
-            fewcol._state["lib"] = {rows: kernel_timed(fn) for rows, fn in kernel.items()}
+            fewcol._state["lib"]["matmul"] = {rows: kernel_timed(fn) for rows, fn in kernel.items()}
         with torch.no_grad():
             for _ in range(2):  # warm-up: packing, first-touch pages
                 policy.predict_action_chunk(obs, initial_noise=noise)
@@ -82,7 +85,8 @@ def main() -> None:
                 start = time.perf_counter()
                 policy.predict_action_chunk(obs, initial_noise=noise)
                 chunks.append(time.perf_counter() - start)
-        fewcol._state["lib"] = kernel
+        if args.fewcol:
+            fewcol._state["lib"]["matmul"] = kernel
         per = {k: v / args.repeats * 1e3 for k, v in spent.items()}
         rest = sum(chunks) / args.repeats * 1e3 - per.get("_encode", 0) - per.get("_prepare_sampling", 0) - per.get("_predict_noise", 0)
         by_columns = sorted((int(k.split(", ")[1].split()[0]), v) for k, v in per.items() if k.startswith("kernel"))

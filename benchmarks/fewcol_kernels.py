@@ -3,8 +3,8 @@
 At batch 1 a denoising step is products ``W [O, K] @ X [K, n]`` with few columns (n = 3·L = 12..48)
 and hundreds of MB of distinct weights, so each product is bound by reading W from memory
 (``latency_floor.py``). This script measures, on one thread, the weight traffic (GB/s) that
-``W @ X`` (torch) and :func:`equibot.nn.fewcol.matmul` (an AVX2/FMA kernel on a panel-packed copy
-of W) reach on about 200 MB of distinct weights, so that no cache helps, next to the machine's
+``W @ X`` (torch) and ``torch.ops.equibot_fewcol.matmul`` (:mod:`equibot.kernels.fewcol`: an AVX2/FMA kernel on a
+panel-packed copy of W) reach on about 200 MB of distinct weights, so that no cache helps, next to the machine's
 streaming read bandwidth. Example (what benchmarks/README.md quotes)::
 
     python benchmarks/fewcol_kernels.py --out benchmarks/results-fewcol-kernels.md
@@ -37,16 +37,16 @@ def main() -> None:
 
     import torch
 
-    from equibot.nn import fewcol
+    from equibot.kernels import fewcol
 
     torch.set_num_threads(1)
     try:
-        fewcol.enable()
+        fewcol.check_available()
     except RuntimeError as e:
         raise SystemExit(str(e))
     # Measure the kernels at every width they are built for (fewcol.KERNEL_COLUMNS), also above the
-    # limit the layers use (fewcol.MAX_COLUMNS); wider products have torch's column only.
-    policy_limit, fewcol.MAX_COLUMNS = fewcol.MAX_COLUMNS, fewcol.KERNEL_COLUMNS
+    # limit the backend's layers use (fewcol.MAX_COLUMNS); wider products have torch's column only.
+    policy_limit = fewcol.MAX_COLUMNS
 
     buf = torch.ones(2**28)  # 1 GiB
     bandwidth = buf.numel() * 4 / median_time(buf.sum, args.repeats, warmup=1) / 1e9
@@ -61,18 +61,19 @@ def main() -> None:
     for shape in args.shapes:
         o, k = (int(v) for v in shape.lower().split("x"))
         count = max(1, round(args.weights_mb * 1e6 / (o * k * 4)))
-        weights = [torch.nn.Parameter(torch.randn(o, k, generator=gen)) for _ in range(count)]
+        weights = [torch.randn(o, k, generator=gen) for _ in range(count)]
         nbytes = count * o * k * 4
         for n in args.columns:
             x = torch.randn(k, n, generator=gen)
+            matmul = fewcol.OPS["matmul"]
             with torch.no_grad():
-                exact = (weights[0].double() @ x.double()).float()
-                error = float((fewcol.matmul(weights[0], x) - exact).norm() / exact.norm())
-                rates = {}
-                for name, f in (("torch", lambda w: w @ x), ("kernel", lambda w: fewcol.matmul(w, x))):
-                    if name == "kernel" and not fewcol.eligible(weights[0], x):
-                        continue
-                    rates[name] = nbytes / median_time(lambda: [f(w) for w in weights], args.repeats, warmup=1) / 1e9
+                rates = {"torch": nbytes / median_time(lambda: [w @ x for w in weights], args.repeats, warmup=1) / 1e9}
+                if n <= fewcol.KERNEL_COLUMNS:  # packed once, as the backend's layers cache them
+                    panels = [fewcol.pack(w, n) for w in weights]
+                    exact = (weights[0].double() @ x.double()).float()
+                    error = float((matmul(panels[0], x, o) - exact).norm() / exact.norm())
+                    rates["kernel"] = nbytes / median_time(lambda: [matmul(p, x, o) for p in panels], args.repeats, warmup=1) / 1e9
+                    del panels
             if "kernel" in rates:
                 rows.append(f"| {o} x {k} | {n} | {rates['torch']:.1f} | {rates['kernel']:.1f} | {rates['kernel'] / rates['torch']:.2f} | {error:.1e} |")
             else:
@@ -96,14 +97,14 @@ def _variants_table(args, bandwidth: float, gen) -> str:
 
     import torch
 
-    from equibot.nn import fewcol
+    from equibot.kernels import fewcol
 
     if args.panels:
         lib = fewcol._compile()
         variants = {"narrow kernel (8-row panels)": (lib, lambda n: fewcol.NARROW[0]),
                     "row-broadcast kernel (what n > 12 uses)": (lib, lambda n: 12 // -(-n // 8))}
     else:
-        variants = {(f"prefetch {d} floats" if d else "no prefetch"): (fewcol._compile(fewcol._kernel_source(d)), fewcol._panel_rows)
+        variants = {(f"prefetch {d} floats" if d else "no prefetch"): (fewcol._compile(fewcol._kernel_source(d)), fewcol.panel_rows)
                     for d in args.prefetch}
     rows = []
     for shape in args.shapes:
@@ -115,7 +116,7 @@ def _variants_table(args, bandwidth: float, gen) -> str:
             runs = []
             for lib, panel_rows in variants.values():
                 height = panel_rows(n)
-                runs.append((getattr(lib, f"equibot_fewcol_matmul{height}"), [fewcol._pack(w, height) for w in weights], []))
+                runs.append((getattr(lib, f"equibot_fewcol_matmul{height}"), [fewcol._pack_rows(w, height) for w in weights], []))
             for _ in range(args.repeats):
                 for fn, panels, rates in runs:
                     start = time.perf_counter()

@@ -109,16 +109,18 @@ def main() -> None:
             rows.append(f"| {name} | {v} | {med * 1e3:.0f} ms ({min(times[v]) * 1e3:.0f}–{max(times[v]) * 1e3:.0f}) | {ratio} | "
                         f"{rel:.1e} | {equi:.1e} | {'ok' if ok else '**wrong**'} | {variants[v][2]:.0f} s |")
         del variants, base
-    lines = [
-        f"Conditions: {cpu_description()}, {os.cpu_count()} cores, torch {torch.__version__}, {args.threads} thread(s), "
-        f"{args.config} configuration, {args.scheduler.upper()}-{args.steps} chunk at batch 1, random weights and inputs, "
-        f"medians (min–max) of {args.rounds} interleaved rounds after {args.warmup} warm-up rounds, {date.today()}.",
-        "",
-        "| policy | variant | chunk | / eager | rel. diff vs fp32 | equivariance error | output | set-up (export, compile) |",
-        "|---|---|---:|---:|---:|---:|---|---:|",
-        *rows,
-    ]
-    publish_table("\n".join(lines), args.out, "inference_backends.py")
+        # after each policy, so that a long run that is stopped keeps the policies it finished
+        lines = [
+            f"Conditions: {cpu_description()}, {os.cpu_count()} cores, torch {torch.__version__}, {args.threads} thread(s), "
+            f"{args.config} configuration, {args.scheduler.upper()}-{args.steps} chunk at batch 1, random weights and inputs, "
+            f"medians (min–max) of {args.rounds} interleaved rounds after {args.warmup} warm-up rounds, {date.today()}.",
+            "",
+            "| policy | variant | chunk | / eager | rel. diff vs fp32 | equivariance error | output | set-up (export, compile) |",
+            "|---|---|---:|---:|---:|---:|---|---:|",
+            *rows,
+        ]
+        print("\n".join(lines[-len(rows):]), file=sys.stderr, flush=True)
+        publish_table("\n".join(lines), args.out, "inference_backends.py")
 
 
 if __name__ == "__main__":

@@ -19,6 +19,7 @@ prints ``encoder + FiLM floor + K x step floor``. Example (what benchmarks/READM
 from __future__ import annotations
 
 import argparse
+import copy
 import os
 from datetime import date
 
@@ -31,14 +32,13 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--buffer-gib", type=float, default=2.0, help="size of the bandwidth probe's buffer")
     ap.add_argument("--fewcol", action="store_true",
-                    help="also measure each part with equibot.nn.fewcol's kernel (needs one thread and a C compiler)")
+                    help="also measure each part on the fewcol inference backend (its network; needs one thread, an AVX2 CPU and a C compiler)")
     ap.add_argument("--out", help="also write the markdown table to this file")
     args = ap.parse_args()
 
     import torch
 
     from equibot import DiffusionPolicy, DiffusionPolicyConfig, EquiBotConfig, EquiBotPolicy
-    from equibot.nn import fewcol
     torch.set_num_threads(args.threads)
     buf = torch.ones(int(args.buffer_gib * 2**30 / 4))
     bandwidth = buf.numel() * 4 / median_time(buf.sum, args.repeats, warmup=1)  # bytes / s
@@ -80,11 +80,10 @@ def main() -> None:
             step_flops = counted_flops(lambda: policy._predict_noise(x, timesteps[0], sampling_ctx))
             for kernel in ([False, True] if args.fewcol else [False]):
                 if kernel:
-                    fewcol.enable()
+                    policy = copy.deepcopy(policy).optimize_for_inference("fewcol")
                 encoder_s = median_time(lambda: policy._encode(pc, state), args.repeats, warmup=1)
                 film_s = median_time(lambda: policy._prepare_sampling(ctx, timesteps), args.repeats, warmup=1) if precomputed else 0.0
                 step_s = median_time(lambda: policy._predict_noise(x, timesteps[0], sampling_ctx), args.repeats, warmup=1)
-                fewcol.disable()
                 rows.append(dict(name=name + (" + fewcol kernel" if kernel else ""), encoder_s=encoder_s, film_s=film_s,
                                  step_s=step_s, film_bytes=film_bytes, film_flops=film_flops,
                                  film_floor=floor(film_bytes, film_flops), step_bytes=step_bytes, step_flops=step_flops,

@@ -12,6 +12,7 @@ import torch
 from conftest import rel_err
 from equibot import SIM3, DiffusionPolicy, DiffusionPolicyConfig, EquiBotConfig, EquiBotPolicy
 from equibot.geometry import random_rotation
+from equibot.kernels import fewcol
 from equibot.layouts import eef_state_layout, eef_velocity_action_layout
 
 STATE = eef_state_layout(2)
@@ -57,15 +58,29 @@ def _equivariance_error(policy, obs, noise, seed=0):
 
 _COMPILE = pytest.mark.skipif(os.environ.get("EQUIBOT_COMPILE_TESTS") != "1",
                               reason="compiles for minutes on CPU; set EQUIBOT_COMPILE_TESTS=1 to run")
-BACKENDS = ["bf16", pytest.param("onnxruntime", marks=pytest.mark.slow), pytest.param("compile", marks=[pytest.mark.slow, _COMPILE])]
+_FEWCOL = pytest.mark.skipif(not fewcol.available(), reason="the fewcol kernel needs an x86-64 AVX2/FMA CPU and a C compiler")
+BACKENDS = ["bf16", pytest.param("fewcol", marks=_FEWCOL), pytest.param("onnxruntime", marks=pytest.mark.slow),
+            pytest.param("compile", marks=[pytest.mark.slow, _COMPILE])]
+
+
+@pytest.fixture
+def fewcol_on_tiny_weights(monkeypatch):
+    """The fewcol kernel's conditions (one thread) and every product on it, small weights too."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    monkeypatch.setattr(fewcol, "MIN_WEIGHT_ELEMS", 0)
+    yield
+    torch.set_num_threads(threads)
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("kind", ["equibot", "dp"])
-def test_backend_matches_fp32_eager(kind, backend):
+def test_backend_matches_fp32_eager(kind, backend, request):
     if backend == "onnxruntime":
         pytest.importorskip("onnxruntime")
         pytest.importorskip("onnxscript")
+    if backend == "fewcol":
+        request.getfixturevalue("fewcol_on_tiny_weights")
     reference = _policy(kind)
     policy = copy.deepcopy(reference).optimize_for_inference(backend)
     assert policy.inference_backend == backend and reference.inference_backend == "eager"
@@ -76,7 +91,7 @@ def test_backend_matches_fp32_eager(kind, backend):
         out = _chunk(policy, obs, noise)
         assert out.dtype == torch.float32 and torch.isfinite(out).all()
         assert rel_err(out, expected) <= (DP_BF16_TOLERANCE if (kind, backend) == ("dp", "bf16") else TOLERANCE)
-        assert rel_err(out, expected) > 0 or backend != "bf16"  # bf16 really ran
+        assert rel_err(out, expected) > 0 or backend not in ("bf16", "fewcol")  # bf16 / the kernel really ran
     if kind == "equibot":
         obs, noise = _inputs(reference)
         assert _equivariance_error(reference, obs, noise) <= 1e-5

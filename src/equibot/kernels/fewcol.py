@@ -299,7 +299,10 @@ def panel_rows(n: int) -> int:
 def pack(weight: torch.Tensor, n: int) -> torch.Tensor:
     """W [O, K] (any strides) -> panels [ceil(O/rows), K, rows] for products with n columns
     (rows = :func:`panel_rows`), rows past O zero; the first argument of ``matmul``."""
-    rows = panel_rows(n)
+    return _pack_rows(weight, panel_rows(n))
+
+
+def _pack_rows(weight: torch.Tensor, rows: int) -> torch.Tensor:
     o, k = weight.shape
     padded = weight.new_zeros(-(-o // rows) * rows, k)
     padded[:o] = weight
