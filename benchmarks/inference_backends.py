@@ -66,6 +66,9 @@ def main() -> None:
     ap.add_argument("--variants", nargs="+", default=["eager", "onnxruntime"],
                     choices=["eager", "fewcol", "bf16", "compile", "onnxruntime"])
     ap.add_argument("--tolerance", type=float, default=1e-2, help="largest relative difference from fp32 eager accepted")
+    ap.add_argument("--clock", default="wall", choices=["wall", "cpu"],
+                    help="time chunks by the wall clock (default) or by this process's CPU time (time.process_time: "
+                         "with one thread, what a chunk costs even on a machine shared with other work)")
     ap.add_argument("--out")
     args = ap.parse_args()
 
@@ -92,12 +95,13 @@ def main() -> None:
             checks[v] = check_chunk(policy, base)
         obs, noise = chunk_inputs(base)[:2]
         times = {v: [] for v in variants}
+        clock = time.process_time if args.clock == "cpu" else time.perf_counter
         for r in range(args.warmup + args.rounds):
             for v, (_, run, _) in variants.items():
-                t0 = time.perf_counter()
+                t0 = clock()
                 run(obs, noise)
                 if r >= args.warmup:
-                    times[v].append(time.perf_counter() - t0)
+                    times[v].append(clock() - t0)
             print(f"[backends] {name} round {r + 1}: " + ", ".join(f"{v} {t[-1] * 1e3:.0f} ms" for v, t in times.items() if t),
                   file=sys.stderr, flush=True)
         eager = statistics.median(times["eager"]) if "eager" in times else None
@@ -113,7 +117,8 @@ def main() -> None:
         lines = [
             f"Conditions: {cpu_description()}, {os.cpu_count()} cores, torch {torch.__version__}, {args.threads} thread(s), "
             f"{args.config} configuration, {args.scheduler.upper()}-{args.steps} chunk at batch 1, random weights and inputs, "
-            f"medians (min–max) of {args.rounds} interleaved rounds after {args.warmup} warm-up rounds, {date.today()}.",
+            f"medians (min–max) of {args.rounds} interleaved rounds after {args.warmup} warm-up rounds, "
+            f"{'CPU time of the process' if args.clock == 'cpu' else 'wall-clock time'}, {date.today()}.",
             "",
             "| policy | variant | chunk | / eager | rel. diff vs fp32 | equivariance error | output | set-up (export, compile) |",
             "|---|---|---:|---:|---:|---:|---|---:|",
