@@ -1,7 +1,7 @@
 r"""Batch-1 action-chunk latency of each inference back-end, side by side in one process.
 
-Every back-end of ``policy.optimize_for_inference`` (and, where given, the few-column kernel) runs
-on its own copy of the same policy (random weights, seed 0), the variants interleaved round by
+Every back-end of ``policy.optimize_for_inference`` (``fewcol``: the hand-written CPU kernel of
+:mod:`equibot.kernels.fewcol`) runs on its own copy of the same policy (random weights, seed 0), the variants interleaved round by
 round so that the machine's drift affects them alike; the table reports medians with min–max.
 Each row also reports what it computed: the chunk's relative difference from the fp32 eager
 policy's on the same observation and noise (``rel. diff vs fp32``), and its rotation-equivariance
@@ -10,13 +10,12 @@ Policy is not equivariant, its row is the control). A row whose difference excee
 or is not finite is marked **wrong** and its time is not to be read as a result. Example::
 
     python benchmarks/inference_backends.py --threads 1 --rounds 4 --warmup 1 --policies equibot dp \
-        --variants eager fewcol onnxruntime bf16 compile --out benchmarks/results-inference-backends.md
+        --variants eager fewcol onnxruntime compile --out benchmarks/results-inference-backends.md
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import copy
 import os
 import statistics
@@ -39,37 +38,18 @@ def _policy(name: str, config: str, scheduler: str, steps: int):
     return DiffusionPolicy(DiffusionPolicyConfig.preset(config, **kw)).eval()
 
 
-@contextlib.contextmanager
-def _fewcol_scope():
-    from equibot.nn import fewcol
-
-    fewcol.enable()
-    try:
-        yield
-    finally:
-        fewcol.disable()
-
-
 def make_variant(base, variant: str):
-    """A copy of ``base`` set up for ``variant`` and the function that runs one chunk with it."""
+    """A copy of ``base`` set up for ``variant`` (``policy.optimize_for_inference``) and the
+    function that runs one chunk with it."""
     import torch
 
     policy = copy.deepcopy(base)
-    fewcol = None
-    if variant == "fewcol":
-        from equibot.nn import fewcol
-    elif variant != "eager":
+    if variant != "eager":
         policy.optimize_for_inference(variant)
 
     def run(obs, noise):
-        if fewcol is not None:
-            fewcol.enable()
-        try:
-            with torch.no_grad():
-                return policy.predict_action_chunk(obs, initial_noise=noise)
-        finally:
-            if fewcol is not None:
-                fewcol.disable()
+        with torch.no_grad():
+            return policy.predict_action_chunk(obs, initial_noise=noise)
 
     return policy, run
 
@@ -86,6 +66,9 @@ def main() -> None:
     ap.add_argument("--variants", nargs="+", default=["eager", "onnxruntime"],
                     choices=["eager", "fewcol", "bf16", "compile", "onnxruntime"])
     ap.add_argument("--tolerance", type=float, default=1e-2, help="largest relative difference from fp32 eager accepted")
+    ap.add_argument("--clock", default="wall", choices=["wall", "cpu"],
+                    help="time chunks by the wall clock (default) or by this process's CPU time (time.process_time: "
+                         "with one thread, what a chunk costs even on a machine shared with other work)")
     ap.add_argument("--out")
     args = ap.parse_args()
 
@@ -109,15 +92,16 @@ def main() -> None:
             variants[v] = (policy, run, setup)
         checks = {}
         for v, (policy, run, _) in variants.items():
-            checks[v] = check_chunk(policy, base, context=_fewcol_scope if v == "fewcol" else contextlib.nullcontext)
+            checks[v] = check_chunk(policy, base)
         obs, noise = chunk_inputs(base)[:2]
         times = {v: [] for v in variants}
+        clock = time.process_time if args.clock == "cpu" else time.perf_counter
         for r in range(args.warmup + args.rounds):
             for v, (_, run, _) in variants.items():
-                t0 = time.perf_counter()
+                t0 = clock()
                 run(obs, noise)
                 if r >= args.warmup:
-                    times[v].append(time.perf_counter() - t0)
+                    times[v].append(clock() - t0)
             print(f"[backends] {name} round {r + 1}: " + ", ".join(f"{v} {t[-1] * 1e3:.0f} ms" for v, t in times.items() if t),
                   file=sys.stderr, flush=True)
         eager = statistics.median(times["eager"]) if "eager" in times else None
@@ -129,16 +113,19 @@ def main() -> None:
             rows.append(f"| {name} | {v} | {med * 1e3:.0f} ms ({min(times[v]) * 1e3:.0f}–{max(times[v]) * 1e3:.0f}) | {ratio} | "
                         f"{rel:.1e} | {equi:.1e} | {'ok' if ok else '**wrong**'} | {variants[v][2]:.0f} s |")
         del variants, base
-    lines = [
-        f"Conditions: {cpu_description()}, {os.cpu_count()} cores, torch {torch.__version__}, {args.threads} thread(s), "
-        f"{args.config} configuration, {args.scheduler.upper()}-{args.steps} chunk at batch 1, random weights and inputs, "
-        f"medians (min–max) of {args.rounds} interleaved rounds after {args.warmup} warm-up rounds, {date.today()}.",
-        "",
-        "| policy | variant | chunk | / eager | rel. diff vs fp32 | equivariance error | output | set-up (export, compile) |",
-        "|---|---|---:|---:|---:|---:|---|---:|",
-        *rows,
-    ]
-    publish_table("\n".join(lines), args.out, "inference_backends.py")
+        # after each policy, so that a long run that is stopped keeps the policies it finished
+        lines = [
+            f"Conditions: {cpu_description()}, {os.cpu_count()} cores, torch {torch.__version__}, {args.threads} thread(s), "
+            f"{args.config} configuration, {args.scheduler.upper()}-{args.steps} chunk at batch 1, random weights and inputs, "
+            f"medians (min–max) of {args.rounds} interleaved rounds after {args.warmup} warm-up rounds, "
+            f"{'CPU time of the process' if args.clock == 'cpu' else 'wall-clock time'}, {date.today()}.",
+            "",
+            "| policy | variant | chunk | / eager | rel. diff vs fp32 | equivariance error | output | set-up (export, compile) |",
+            "|---|---|---:|---:|---:|---:|---|---:|",
+            *rows,
+        ]
+        print("\n".join(lines[-len(rows):]), file=sys.stderr, flush=True)
+        publish_table("\n".join(lines), args.out, "inference_backends.py")
 
 
 if __name__ == "__main__":
