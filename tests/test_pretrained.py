@@ -103,7 +103,7 @@ def test_a_policy_loads_by_name_and_predicts_as_saved(root, tiny_policy, task):
 
 
 def test_an_unknown_name_is_refused_with_the_available_ones(root, tmp_path, capsys):
-    with pytest.raises(PretrainedNotFoundError, match=r"no pretrained policy 'pusht/nope'; available: pusht/tiny"):
+    with pytest.raises(PretrainedNotFoundError, match=r"no pretrained policy 'pusht/nope'; available: .*pusht/tiny"):
         pretrained.load("pusht/nope")
     for bad in ("pusht", "../pusht/tiny", "pusht/tiny/x", ""):
         with pytest.raises(ValueError, match="<task>/<method>"):
@@ -111,7 +111,7 @@ def test_an_unknown_name_is_refused_with_the_available_ones(root, tmp_path, caps
     with pytest.raises(PretrainedNotFoundError, match="none are installed"):
         pretrained.path("pusht/tiny", root=tmp_path / "empty")
     err = _error(capsys, ["eval", "--policy", "pretrained:pusht/nope", "--out", str(tmp_path / "o"), *EVAL_FAST])
-    assert "no pretrained policy 'pusht/nope'" in err and "available: pusht/tiny" in err
+    assert "no pretrained policy 'pusht/nope'" in err and "pusht/tiny" in err.split("available:")[1]
     err = _error(capsys, ["eval", "--policy", "pretrained:pusht/tiny", "--task", "fold", "--out", str(tmp_path / "o"), *EVAL_FAST])
     assert "was trained on task 'pusht', not 'fold'" in err
     assert not (tmp_path / "o").exists()
