@@ -96,6 +96,13 @@ METHODS: dict[str, MethodSpec] = {
     "equibot": MethodSpec("equibot", "equibot"),
     "dp": MethodSpec("dp", "dp"),
     "dp_aug": MethodSpec("dp_aug", "dp", augment=True),
+    # The paper's comparisons (docs/methods.md defines each).
+    "dp3": MethodSpec("dp3", "dp3", task_overrides="dp"),
+    "dp3_aug": MethodSpec("dp3_aug", "dp3", augment=True, task_overrides="dp"),
+    "equibot_dp3": MethodSpec("equibot_dp3", "equibot", config=dict(encoder="vn_dp3")),
+    "equibot_no_rot": MethodSpec("equibot_no_rot", "equibot", config=dict(equivariance=("trans", "scale"))),
+    "equibot_no_trans": MethodSpec("equibot_no_trans", "equibot", config=dict(equivariance=("rot", "scale"))),
+    "equibot_no_scale": MethodSpec("equibot_no_scale", "equibot", config=dict(equivariance=("rot", "trans"))),
 }
 
 _TASKS: dict[str, Callable[[], TaskSpec]] = {}

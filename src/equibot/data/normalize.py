@@ -3,16 +3,34 @@
 A :class:`Normalizer` is a per-dimension affine map ``x_n = (x - offset) / scale``. Both policies use
 it, with statistics chosen so that they respect the geometry of the layouts:
 
-* Diffusion Policy (:func:`fit_minmax`): every dimension is mapped to [-1, 1] from its min and max.
+* Diffusion Policy (:func:`fit_diffusion_policy`): every dimension is mapped to [-1, 1] from its
+  min and max (:func:`fit_minmax`); what a *constant* dimension gets is set by ``constant_scale``
+  (below).
 * EquiBot (:func:`fit_equibot`): points and vectors are left to the encoder's canonicalisation
   (centroid and mean radius of the cloud) plus one joint isotropic scale ``target_norm`` =
   (mean point-cloud radius) / (action scale), as the paper's supplementary describes; direction
   fields get one isotropic scale per field (their largest norm; 1 for unit vectors); scalars are
   mapped to [-1, 1] per dimension. Nothing here may mix x, y and z, or equivariance would break.
 
-A dimension that is constant in the data (gravity, a gripper that never moves) gets scale 1 and
-offset equal to its value, so that a different test-time value moves the input by a bounded amount
-instead of blowing it up by 1e12 (the reference divides by max - min + 1e-12).
+A dimension that is constant in the data (gravity, a gripper that never moves, Push T's goal) gets
+offset equal to its value and a finite scale, so that a different test-time value moves the input by
+a bounded amount instead of blowing it up by 1e12 (the reference divides by max - min + 1e-12).
+Which scale (:data:`CONSTANT_SCALES`, Diffusion Policy's ``constant_scale`` setting):
+
+* ``"unit"``: scale 1 in raw units. A constant position in pixels then moves the normalised input
+  by hundreds when the scene moves, while the varying positions beside it move by about one.
+* ``"layout"``: the scale follows the field's kind in the layout, so that a moved constant point
+  moves the normalised input about as much as a moved varying point does:
+
+  - point (and the cloud's axes): the *shared point range* R_p, the largest half-range
+    (max − min)/2 over all non-constant coordinates of the cloud and of every point field of the
+    state and the action;
+  - vector: the largest half-range over the non-constant coordinates of the vector fields (state
+    and action), R_p if there are none;
+  - direction and scalar: 1 (directions are unit-sized; a scalar has no shared unit).
+
+  Where nothing varies, R_p = 1. EquiBot's statistics (:func:`fit_equibot`) are not affected: its
+  scalars keep scale 1 when constant.
 """
 
 from __future__ import annotations
@@ -27,6 +45,9 @@ from ..geometry import Layout
 
 # Below this range (relative to the magnitude) a dimension is treated as constant.
 CONSTANT_RTOL = 1e-6
+
+# How Diffusion Policy's min-max normaliser scales a dimension that is constant in the data.
+CONSTANT_SCALES = ("unit", "layout")
 
 
 @dataclass
@@ -83,22 +104,72 @@ def _flat(x: np.ndarray, dim: int) -> np.ndarray:
     return x
 
 
-def _minmax_params(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Offset/scale mapping [lo, hi] to [-1, 1]; constant dims get scale 1 and offset = value."""
+def _is_constant(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Which dims of a [lo, hi] range count as constant (range below CONSTANT_RTOL of the magnitude)."""
+    return (hi - lo) / 2 <= CONSTANT_RTOL * np.maximum(1.0, np.abs((hi + lo) / 2))
+
+
+def _minmax_params(lo: np.ndarray, hi: np.ndarray, constant_scale: np.ndarray | float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Offset/scale mapping [lo, hi] to [-1, 1]; constant dims get offset = value and scale
+    ``constant_scale`` (a number or one per dim)."""
     offset = (hi + lo) / 2
     half = (hi - lo) / 2
-    const = half <= CONSTANT_RTOL * np.maximum(1.0, np.abs(offset))
-    return offset, np.where(const, 1.0, half)
+    return offset, np.where(_is_constant(lo, hi), constant_scale, half)
 
 
-def fit_minmax(x: np.ndarray, dim: int) -> Normalizer:
-    """Per-dimension min-max normaliser to [-1, 1] over all rows of ``x`` [..., dim]."""
+def fit_minmax(x: np.ndarray, dim: int, constant_scale: np.ndarray | float = 1.0) -> Normalizer:
+    """Per-dimension min-max normaliser to [-1, 1] over all rows of ``x`` [..., dim]; a constant
+    dimension gets scale ``constant_scale`` (a positive number or an array [dim])."""
     x = _flat(x, dim)
-    return Normalizer(*_minmax_params(x.min(0), x.max(0)))
+    return Normalizer(*_minmax_params(x.min(0), x.max(0), constant_scale))
+
+
+def fit_diffusion_policy(
+    pc: np.ndarray, state: np.ndarray, action: np.ndarray, state_layout: Layout, action_layout: Layout,
+    constant_scale: str = "layout",
+) -> dict[str, Normalizer]:
+    """Diffusion Policy's min-max statistics over the whole training set.
+
+    Args:
+        pc: [T, N, 3] clouds (world frame); state: [T, S] by ``state_layout``; action: [T, A] by
+            ``action_layout``.
+        constant_scale: ``"unit"`` or ``"layout"``, the scale of constant dimensions (see the module
+            docstring); varying dimensions are the same under both.
+
+    Returns ``{"pc": Normalizer(3), "state": Normalizer(S), "action": Normalizer(A)}``.
+    """
+    if constant_scale not in CONSTANT_SCALES:
+        raise ValueError(f"constant_scale must be one of {CONSTANT_SCALES}, got {constant_scale!r}")
+    pc, state, action = _flat(pc, 3), _flat(state, state_layout.size), _flat(action, action_layout.size)
+    if constant_scale == "unit":
+        return {"pc": fit_minmax(pc, 3), "state": fit_minmax(state, state_layout.size), "action": fit_minmax(action, action_layout.size)}
+    ranges = {k: (x.min(0), x.max(0)) for k, x in (("pc", pc), ("state", state), ("action", action))}
+
+    def varying_half_ranges(key: str, dims: np.ndarray) -> np.ndarray:
+        lo, hi = ranges[key][0][dims], ranges[key][1][dims]
+        return ((hi - lo) / 2)[~_is_constant(lo, hi)]
+
+    layouts = {"state": state_layout, "action": action_layout}
+    points = [varying_half_ranges("pc", np.arange(3))]
+    vectors = []
+    for key, layout in layouts.items():
+        points.append(varying_half_ranges(key, layout.vector_index("point").reshape(-1)))
+        vectors.append(varying_half_ranges(key, layout.vector_index("vector").reshape(-1)))
+    points, vectors = np.concatenate(points), np.concatenate(vectors)
+    r_point = float(points.max()) if points.size else 1.0
+    r_vector = float(vectors.max()) if vectors.size else r_point
+    out = {"pc": Normalizer(*_minmax_params(*ranges["pc"], r_point))}
+    for key, layout in layouts.items():
+        fill = np.ones(layout.size)
+        fill[layout.vector_index("point").reshape(-1)] = r_point
+        fill[layout.vector_index("vector").reshape(-1)] = r_vector
+        out[key] = Normalizer(*_minmax_params(*ranges[key], fill))
+    return out
 
 
 def fit_equibot(
-    pc: np.ndarray, state: np.ndarray, action: np.ndarray, state_layout: Layout, action_layout: Layout, action_scale_stat: str = "max"
+    pc: np.ndarray, state: np.ndarray, action: np.ndarray, state_layout: Layout, action_layout: Layout, action_scale_stat: str = "max",
+    centred: bool = True, scaled: bool = True,
 ) -> dict[str, Any]:
     """EquiBot statistics over the whole training set.
 
@@ -113,8 +184,15 @@ def fit_equibot(
             1.8) and 17 % of Square's (up to 3.4). Sampling with ``per_vector_norm`` clipping at 1
             pulls those back; on an undertrained Can policy this still predicted the demonstrations
             better than clipping at 2 or not clipping (experiments/robomimic/diagnostics/README.md).
+        centred: point actions are measured from their frame's cloud centroid (True, EquiBot's
+            canonical frame) or from the world origin (False: the ``no_trans`` ablation, whose
+            canonical frame is not centred).
+        scaled: False for the ``no_scale`` ablation, whose canonical frame divides every cloud by
+            one constant: the result then also holds ``fixed_scale`` = (mean cloud radius) /
+            ``target_norm``, so that training clouds reach the backbone with EquiBot's mean radius.
 
-    Returns a dict with ``target_norm`` (float) and ``state`` / ``action`` :class:`Normalizer`.
+    Returns a dict with ``target_norm`` (float) and ``state`` / ``action`` :class:`Normalizer`
+    (and ``fixed_scale`` if not ``scaled``).
     """
     pc = np.asarray(pc, dtype=np.float64)
     if pc.ndim != 3 or pc.shape[-1] != 3 or pc.shape[1] == 0:
@@ -131,7 +209,7 @@ def fit_equibot(
         idx = action_layout.vector_index(kind)
         if len(idx):
             vecs = action[:, idx]  # [T, n, 3]
-            if kind == "point":
+            if kind == "point" and centred:
                 if len(action) != len(centroid):
                     raise ValueError("point actions need one cloud per action row to measure their scale")
                 vecs = vecs - centroid[:, None]
@@ -146,11 +224,14 @@ def fit_equibot(
     # No scaled actions (or all zero): keep the canonical cloud at unit radius.
     target_norm = s_pc / s_ac if s_ac > 0 else 1.0
 
-    return {
+    out = {
         "target_norm": target_norm,
         "state": _fit_layout_normalizer(state, state_layout),
         "action": _fit_layout_normalizer(action, action_layout),
     }
+    if not scaled:
+        out["fixed_scale"] = s_pc / target_norm
+    return out
 
 
 def _fit_layout_normalizer(x: np.ndarray, layout: Layout) -> Normalizer:

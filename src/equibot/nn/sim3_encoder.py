@@ -90,27 +90,50 @@ class VecPointNet(nn.Module):
 class SIM3Encoder(nn.Module):
     """Canonicalise a cloud (centroid, mean radius) and encode it with :class:`VecPointNet`.
 
-    ``forward(pc [B, N, 3], target_norm) -> dict`` with
+    ``forward(pc [B, N, 3], target_norm, fixed_scale=1.0) -> dict`` with
 
     * ``so3``    [B, c, 3]  rotation-equivariant latent,
     * ``inv``    [B, c]     invariant latent (sum over xyz of ``fc_inv(so3) ⊙ so3``),
     * ``center`` [B, 3]     centroid,
     * ``scale``  [B]        mean distance to the centroid divided by ``target_norm``, so that the
                             backbone always sees a cloud of mean radius ``target_norm``.
+
+    Switches for other encoders and the ablations (keyword-only; the defaults are EquiBot's):
+
+    * ``backbone``: another module in place of :class:`VecPointNet`, called on the canonical cloud
+      [B, N, 3] and returning ``(latent [B, c, 3], ...)`` or a plain tensor ``[B, 3c]`` (read as c
+      vectors; then ``so3`` and ``inv`` carry no guarantee);
+    * ``center=False``: ``center`` is 0 (no centring; the scale is still measured about the
+      centroid), so the encoder is no longer translation-equivariant;
+    * ``scale=False``: ``scale`` is the constant ``fixed_scale`` for every cloud, so it is no longer
+      scale-equivariant.
     """
 
-    def __init__(self, hidden_dim: int = 32, latent_dim: int = 32, num_layers: int = 4, knn: int = 8):
+    def __init__(self, hidden_dim: int = 32, latent_dim: int = 32, num_layers: int = 4, knn: int = 8, *,
+                 backbone: nn.Module | None = None, center: bool = True, scale: bool = True):
         super().__init__()
-        self.backbone = VecPointNet(hidden_dim, latent_dim, num_layers, knn)
+        self.backbone = VecPointNet(hidden_dim, latent_dim, num_layers, knn) if backbone is None else backbone
         self.fc_inv = VecLinear(latent_dim, latent_dim)
+        self.centers, self.scales = center, scale
 
-    def forward(self, pc: torch.Tensor, target_norm: float | torch.Tensor = 1.0) -> dict[str, torch.Tensor]:
-        center = pc.mean(dim=1)  # [B, 3]
-        x = pc - center[:, None]
-        radius = x.norm(dim=-1).mean(dim=1)  # [B]
-        # The policy rejects degenerate clouds with a clear message before this point; the clamp
-        # only keeps a direct caller from dividing by zero.
-        scale = radius.clamp_min(torch.finfo(pc.dtype).tiny) / target_norm
-        so3, _ = self.backbone(x / scale[:, None, None])
+    def forward(self, pc: torch.Tensor, target_norm: float | torch.Tensor = 1.0,
+                fixed_scale: float = 1.0) -> dict[str, torch.Tensor]:
+        centroid = pc.mean(dim=1)  # [B, 3]
+        x = pc - centroid[:, None]
+        if self.scales:
+            radius = x.norm(dim=-1).mean(dim=1)  # [B]
+            # The policy rejects degenerate clouds with a clear message before this point; the clamp
+            # only keeps a direct caller from dividing by zero.
+            scale = radius.clamp_min(torch.finfo(pc.dtype).tiny) / target_norm
+        else:
+            scale = pc.new_full(pc.shape[:1], float(fixed_scale))
+        if self.centers:
+            center = centroid
+        else:
+            center, x = torch.zeros_like(centroid), pc
+        out = self.backbone(x / scale[:, None, None])
+        so3 = out[0] if isinstance(out, tuple) else out
+        if so3.dim() == 2:
+            so3 = so3.reshape(so3.shape[0], -1, 3)
         inv = (self.fc_inv(so3)[0] * so3).sum(dim=2)
         return {"so3": so3, "inv": inv, "center": center, "scale": scale}

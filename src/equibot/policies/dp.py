@@ -3,8 +3,13 @@
 A PointNet encoder (max-pooled, no centring) maps each normalised frame to a feature vector; the
 global conditioning is [feature, normalised state] per frame, flattened over the Ho frames; the
 standard conditional U-Net denoises the normalised action chunk [B, Hp, A]. Every dimension of the
-cloud (per axis), state and action is min-max normalised to [-1, 1] over the training set. The
-layouts are used only for their sizes: nothing here is equivariant.
+cloud (per axis), state and action is min-max normalised to [-1, 1] over the training set
+(:func:`equibot.data.normalize.fit_diffusion_policy`). The layouts are used only for their sizes
+and for the scale of dimensions that are constant in the training data (``constant_scale``):
+nothing here is equivariant.
+
+Subclasses (:class:`equibot.policies.dp3.DP3Policy`) replace the observation encoder through
+:meth:`DiffusionPolicy._build_encoder` and :meth:`DiffusionPolicy._features`.
 """
 
 from __future__ import annotations
@@ -14,7 +19,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..data.normalize import Normalizer, fit_minmax
+from torch import nn
+
+from ..data.normalize import Normalizer, fit_diffusion_policy
 from ..nn.pointnet import PointNetEncoder
 from ..nn.unet1d import ConditionalUnet1D
 from .base import DiffusionPolicyBase, register_policy
@@ -30,10 +37,8 @@ class DiffusionPolicy(DiffusionPolicyBase):
 
     def __init__(self, config: DiffusionPolicyConfig):
         super().__init__(config)
-        h = config.encoder_hidden_dim
-        obs_dim = h + config.state_layout.size
+        self.encoder, obs_dim = self._build_encoder(config)
         cond_dim = config.obs_horizon * obs_dim
-        self.encoder = PointNetEncoder(3, h, h, config.encoder_layers)
         self.noise_pred_net = ConditionalUnet1D(
             input_dim=config.action_layout.size,
             global_cond_dim=cond_dim,
@@ -44,6 +49,15 @@ class DiffusionPolicy(DiffusionPolicyBase):
             cond_predict_scale=config.cond_predict_scale,
         )
         self.set_normalization(None)
+
+    def _build_encoder(self, config: DiffusionPolicyConfig) -> tuple[nn.Module, int]:
+        """The observation encoder and the size of its per-frame feature (PointNet + raw state)."""
+        h = config.encoder_hidden_dim
+        return PointNetEncoder(3, h, h, config.encoder_layers), h + config.state_layout.size
+
+    def _features(self, pc: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """Per-frame features of normalised frames: pc [F, N, 3], state [F, S] -> [F, obs_dim]."""
+        return torch.cat([self.encoder(pc), state], dim=-1)
 
     def set_normalization(self, stats: dict[str, Any] | None) -> None:
         """Set ``{"pc": {...}, "state": {...}, "action": {...}}`` normalisers; None = identity."""
@@ -64,15 +78,13 @@ class DiffusionPolicy(DiffusionPolicyBase):
 
     def set_normalization_from_data(self, pc: np.ndarray, state: np.ndarray, action: np.ndarray) -> None:
         cfg = self.config
-        self.set_normalization(
-            {"pc": fit_minmax(pc, 3), "state": fit_minmax(state, cfg.state_layout.size), "action": fit_minmax(action, cfg.action_layout.size)}
-        )
+        self.set_normalization(fit_diffusion_policy(pc, state, action, cfg.state_layout, cfg.action_layout, cfg.constant_scale))
 
     def _encode(self, pc: torch.Tensor, state: torch.Tensor) -> dict[str, torch.Tensor]:
         b, ho, n, _ = pc.shape
-        feats = self.encoder(self.pc_normalizer.normalize(pc).reshape(b * ho, n, 3)).reshape(b, ho, -1)
-        cond = torch.cat([feats, self.state_normalizer.normalize(state)], dim=-1).reshape(b, -1)
-        return {"global_cond": cond}
+        pc_n = self.pc_normalizer.normalize(pc).reshape(b * ho, n, 3)
+        state_n = self.state_normalizer.normalize(state).reshape(b * ho, -1)
+        return {"global_cond": self._features(pc_n, state_n).reshape(b, -1)}
 
     def to_canonical(self, action: torch.Tensor, ctx: dict[str, torch.Tensor]) -> torch.Tensor:
         return self.action_normalizer.normalize(action)

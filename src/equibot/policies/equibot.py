@@ -16,6 +16,13 @@ Guarantee: for g = (R, t, s) in SIM(3) applied to every geometric input (cloud, 
 directions — gravity included), with the initial (and DDPM per-step) noise rotated by R,
 ``predict_action_chunk(g·obs) = g·predict_action_chunk(obs)``. Clipping must be ``none`` or
 ``per_vector_norm``; ``per_coordinate`` breaks rotation equivariance.
+
+The same class builds the paper's comparisons as config switches (see :class:`EquiBotConfig`):
+``encoder="vn_dp3"`` (DP3's encoder made equivariant; the guarantee holds) and ``equivariance``
+without ``"rot"`` / ``"trans"`` / ``"scale"`` (the guarantee holds for the remaining symmetries
+only: without ``"trans"``, rotation and scale about the world origin). Without ``"rot"`` the
+conditioning is flattened to numbers (vectors first, frame-major, then the scalar state) and
+Diffusion Policy's U-Net denoises the canonical chunk.
 """
 
 from __future__ import annotations
@@ -27,7 +34,10 @@ import torch
 
 from ..data.normalize import Normalizer, check_equivariant_normalizer, fit_equibot
 from ..geometry import GEOMETRIC_KINDS, Layout
+from ..nn.dp3_encoder import DP3PointEncoder, VecDP3Backbone
+from ..nn.pointnet import PointNetEncoder
 from ..nn.sim3_encoder import SIM3Encoder
+from ..nn.unet1d import ConditionalUnet1D
 from ..nn.vec_unet1d import VecConditionalUnet1D
 from .base import DiffusionPolicyBase, register_policy
 from .config import EquiBotConfig
@@ -80,27 +90,55 @@ class EquiBotPolicy(DiffusionPolicyBase):
         super().__init__(config)
         self.state_routing = _VectorRouting(config.state_layout)
         self.action_routing = _VectorRouting(config.action_layout)
+        eq = config.equivariance
+        self.rotation_equivariant = "rot" in eq
         c = config.encoder_latent_dim
         vec_cond = config.obs_horizon * (c + self.state_routing.num_vectors)
-        self.encoder = SIM3Encoder(config.encoder_hidden_dim, c, config.encoder_layers, config.knn)
-        self.noise_pred_net = VecConditionalUnet1D(
-            input_dim=self.action_routing.num_vectors,
-            cond_dim=vec_cond,
-            scalar_input_dim=self.action_routing.num_scalars,
-            scalar_cond_dim=config.obs_horizon * self.state_routing.num_scalars,
-            diffusion_step_embed_dim=config.diffusion_step_embed_dim or vec_cond,
-            down_dims=config.down_dims,
-            kernel_size=config.kernel_size,
-            cond_predict_scale=config.cond_predict_scale,
-        )
+        scalar_cond = config.obs_horizon * self.state_routing.num_scalars
+        self.encoder = SIM3Encoder(config.encoder_hidden_dim, c, config.encoder_layers, config.knn,
+                                   backbone=self._backbone(config), center="trans" in eq, scale="scale" in eq)
+        if self.rotation_equivariant:
+            self.noise_pred_net = VecConditionalUnet1D(
+                input_dim=self.action_routing.num_vectors,
+                cond_dim=vec_cond,
+                scalar_input_dim=self.action_routing.num_scalars,
+                scalar_cond_dim=scalar_cond,
+                diffusion_step_embed_dim=config.diffusion_step_embed_dim or vec_cond,
+                down_dims=config.down_dims,
+                kernel_size=config.kernel_size,
+                cond_predict_scale=config.cond_predict_scale,
+            )
+        else:
+            cond_dim = 3 * vec_cond + scalar_cond
+            self.noise_pred_net = ConditionalUnet1D(
+                input_dim=config.action_layout.size,
+                global_cond_dim=cond_dim,
+                diffusion_step_embed_dim=config.diffusion_step_embed_dim or cond_dim,
+                down_dims=config.down_dims,
+                kernel_size=config.kernel_size,
+                n_groups=config.n_groups,
+                cond_predict_scale=config.cond_predict_scale,
+            )
         self.set_normalization(None)
+
+    @staticmethod
+    def _backbone(config: EquiBotConfig) -> torch.nn.Module | None:
+        """The point backbone inside the canonicalisation (None: the SIM(3) encoder's VN-PointNet)."""
+        c = config.encoder_latent_dim
+        if "rot" in config.equivariance:
+            return None if config.encoder == "sim3" else VecDP3Backbone(config.dp3_point_dims, c)
+        if config.encoder == "sim3":
+            return PointNetEncoder(3, config.encoder_hidden_dim, 3 * c, config.encoder_layers)
+        return DP3PointEncoder(3, config.dp3_point_dims, 3 * c)
 
     # ------------------------------------------------------------------ normalisation
     def set_normalization(self, stats: dict[str, Any] | None) -> None:
-        """Set ``{"target_norm": float, "state": {...}, "action": {...}}``; None = identity."""
+        """Set ``{"target_norm": float, "state": {...}, "action": {...}}`` (and ``"fixed_scale"``
+        without scale equivariance; default 1); None = identity."""
         cfg = self.config
         if stats is None:
             self.target_norm = 1.0
+            self.fixed_scale = 1.0
             self.state_normalizer = Normalizer.identity(cfg.state_layout.size)
             self.action_normalizer = Normalizer.identity(cfg.action_layout.size)
             return
@@ -114,30 +152,38 @@ class EquiBotPolicy(DiffusionPolicyBase):
         check_equivariant_normalizer(state, cfg.state_layout, "state")
         check_equivariant_normalizer(action, cfg.action_layout, "action")
         target = float(stats["target_norm"])
-        if not (target > 0 and np.isfinite(target)):
-            raise ValueError(f"target_norm must be positive and finite, got {target}")
+        fixed = float(stats.get("fixed_scale", 1.0))
+        for name, value in (("target_norm", target), ("fixed_scale", fixed)):
+            if not (value > 0 and np.isfinite(value)):
+                raise ValueError(f"{name} must be positive and finite, got {value}")
         self.target_norm, self.state_normalizer, self.action_normalizer = target, state, action
+        self.fixed_scale = fixed
 
     def normalization_dict(self) -> dict[str, Any]:
-        return {
+        out = {
             "target_norm": self.target_norm,
             "state": self.state_normalizer.to_dict(),
             "action": self.action_normalizer.to_dict(),
         }
+        if "scale" not in self.config.equivariance:
+            out["fixed_scale"] = self.fixed_scale
+        return out
 
     def set_normalization_from_data(self, pc: np.ndarray, state: np.ndarray, action: np.ndarray) -> None:
         cfg = self.config
-        self.set_normalization(fit_equibot(pc, state, action, cfg.state_layout, cfg.action_layout, cfg.action_scale_stat))
+        eq = cfg.equivariance
+        self.set_normalization(fit_equibot(pc, state, action, cfg.state_layout, cfg.action_layout, cfg.action_scale_stat,
+                                           centred="trans" in eq, scaled="scale" in eq))
 
     # ------------------------------------------------------------------ checks
     def _check_cloud(self, pc: torch.Tensor) -> None:
-        if pc.shape[2] < self.config.knn:
+        if self.config.encoder == "sim3" and self.rotation_equivariant and pc.shape[2] < self.config.knn:
             raise ValueError(f"point cloud has {pc.shape[2]} points, but the encoder needs at least k={self.config.knn}")
 
     # ------------------------------------------------------------------ method parts
     def _encode(self, pc: torch.Tensor, state: torch.Tensor) -> dict[str, torch.Tensor]:
         b, ho, n, _ = pc.shape
-        enc = self.encoder(pc.reshape(b * ho, n, 3), self.target_norm)
+        enc = self.encoder(pc.reshape(b * ho, n, 3), self.target_norm, self.fixed_scale)
         so3 = enc["so3"].reshape(b, ho, -1, 3)
         center = enc["center"].reshape(b, ho, 3)[:, -1]
         scale = enc["scale"].reshape(b, ho)[:, -1]
@@ -145,7 +191,10 @@ class EquiBotPolicy(DiffusionPolicyBase):
         vecs = self.state_routing.canonicalize(self.state_routing.vectors(s), center, scale)
         cond = torch.cat([so3, vecs], dim=2).reshape(b, -1, 3)  # frame-major channels
         scalar_cond = self.state_routing.scalars(s).reshape(b, -1)
-        return {"cond": cond, "scalar_cond": scalar_cond, "center": center, "scale": scale}
+        ctx = {"cond": cond, "scalar_cond": scalar_cond, "center": center, "scale": scale}
+        if not self.rotation_equivariant:
+            ctx["global_cond"] = torch.cat([cond.reshape(b, -1), scalar_cond], dim=-1)
+        return ctx
 
     def to_canonical(self, action: torch.Tensor, ctx: dict[str, torch.Tensor]) -> torch.Tensor:
         """World actions [B, Hp, A] -> the canonical frame the diffusion runs in."""
@@ -162,9 +211,13 @@ class EquiBotPolicy(DiffusionPolicyBase):
     def _precompute_film(self, timesteps: torch.Tensor, ctx: dict[str, Any]) -> list | None:
         if len(timesteps) * ctx["cond"].shape[0] > self.MAX_PRECOMPUTED_FILM_ROWS:
             return None
+        if not self.rotation_equivariant:
+            return self.noise_pred_net.precompute_film(timesteps, ctx["global_cond"])
         return self.noise_pred_net.precompute_film(timesteps, ctx["cond"], ctx["scalar_cond"])
 
     def _predict_noise(self, x_t: torch.Tensor, t: torch.Tensor, ctx: dict[str, Any]) -> torch.Tensor:
+        if not self.rotation_equivariant:
+            return self.noise_pred_net(x_t, t, ctx["global_cond"], film=self._film_of(ctx, t))
         r = self.action_routing
         scalars = r.scalars(x_t) if r.num_scalars else None
         film = self._film_of(ctx, t)
