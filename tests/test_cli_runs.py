@@ -236,3 +236,18 @@ def test_eval_of_an_overwritten_checkpoint_is_one_line_naming_the_file(demos, tm
     weights.write_bytes(bytes(data))
     err = _error(capsys, ["eval", "--run", str(run), "--setups", "original", "--episodes", "1", "--workers", "1"])
     assert f"{weights} is corrupt" in err and "SHA-256" in err
+
+
+def test_a_run_recorded_before_a_config_field_existed_resumes_with_the_value_its_absence_means(demos, tmp_path):
+    """A DP run written before ``constant_scale`` existed ran with 'unit'; resuming it keeps 'unit'
+    (a newer default must neither refuse the resume nor change the policy under it)."""
+    run = tmp_path / "old_dp"
+    main(["train", "--task", "pusht", "--method", "dp", "--data", str(demos), "--run", str(run), "--steps", "2", "--batch-size", "4"])
+    meta = json.loads((run / "run.json").read_text())
+    assert meta["policy_config"].pop("constant_scale") == "layout"  # the new default, written because it is not the legacy value
+    (run / "run.json").write_text(json.dumps(meta))
+    main(["train", "--task", "pusht", "--method", "dp", "--data", str(demos), "--run", str(run), "--resume", "--steps", "3"])
+    resumed = json.loads((run / "run.json").read_text())["policy_config"]
+    assert "constant_scale" not in resumed  # still the legacy value ('unit'), left out as before
+    saved = json.loads(sorted((run / "checkpoints").glob("step_*"))[-1].joinpath("config.json").read_text())
+    assert saved["config"].get("constant_scale", "unit") == "unit"

@@ -169,8 +169,19 @@ def train_run(task_name: str, method_name: str, data: Path, run_dir: Path, seed:
     elif not overwrite:
         check_new_run(run_dir)
     seed = 0 if seed is None else seed
+    policy_overrides = dict(policy_overrides or {})
+    if plan is not None:
+        # A run recorded before a config field existed ran with the value its absence means (the
+        # config class's LEGACY): resume it with that value, not with a newer default.
+        from .policies import POLICY_TYPES
+
+        saved_cfg = plan.run.get("policy_config") or {}
+        legacy = POLICY_TYPES[method.policy].config_class.LEGACY if saved_cfg else {}
+        for key, value in legacy.items():
+            if key not in saved_cfg:
+                policy_overrides.setdefault(key, value)
     seed_everything(seed)  # before the policy exists: its initial weights come from this seed too
-    policy = build_policy(task, method, **(policy_overrides or {}))
+    policy = build_policy(task, method, **policy_overrides)
     cfg = policy.config
     meta = {"task": task_name, "method": method_name, "data": str(data), "num_demos": num_demos, "seed": seed,
             "augmentation": None, "policy_config": cfg.to_dict()}
