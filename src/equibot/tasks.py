@@ -5,8 +5,10 @@ Diffusion Policy's lesson: N tasks and M methods should cost N + M pieces of cod
 layouts, OOD geometry) and the method side (policies, trainer, evaluation), so adding a task means
 registering one spec; no policy, trainer or evaluation code changes.
 
-Methods are presets too (:data:`METHODS`): ``equibot`` (EquiBotPolicy), ``dp`` (DiffusionPolicy)
-and ``dp_aug`` (DiffusionPolicy trained with SIM(3) data augmentation through the layouts). A new
+Methods are presets too (:data:`METHODS`): ``equibot`` (EquiBotPolicy), ``dp`` (DiffusionPolicy),
+``dp_aug`` (DiffusionPolicy trained with SIM(3) data augmentation through the layouts) and the
+paper's comparisons (EquivAct with and without a diffusion head, the DP3 family, EquiBot's
+equivariance ablations; docs/methods.md defines each). A new
 method is one :class:`MethodSpec`: a registered policy type (:func:`equibot.policies.base.register_policy`),
 its preset, config overrides and whether the data are augmented.
 """
