@@ -210,6 +210,12 @@ class EquivActConfig(EquiBotConfig):
                 f"(got {self.obs_horizon}, {self.pred_horizon}, {self.action_horizon}); the diffusion variant "
                 "(method equivact_diffusion_h16) takes longer horizons"
             )
+        if self.encoder != "sim3" or tuple(self.equivariance) != ("rot", "trans", "scale"):
+            raise ValueError(
+                f"{name} uses EquiBot's SIM(3) encoder with all three symmetries; encoder={self.encoder!r} and "
+                f"equivariance={tuple(self.equivariance)} are EquiBot's ablation switches (methods equibot_dp3, "
+                "equibot_no_rot/no_trans/no_scale), not EquivAct's"
+            )
         if self.head_layers < 1:
             raise ValueError(f"head_layers must be at least 1, got {self.head_layers}")
         if self.head_dim is not None and self.head_dim < 1:
@@ -282,6 +288,7 @@ class _EquivActBase(DiffusionPolicyBase):
 
     def __init__(self, config: EquivActConfig):
         super().__init__(config)
+        self.rotation_equivariant = True  # read by EquiBot's canonical-frame methods reused here
         self.state_routing = _VectorRouting(config.state_layout)
         self.action_routing = _VectorRouting(config.action_layout)
         self.arms = end_effector_arms(config.state_layout, config.action_layout, config.eef_fields)
