@@ -159,7 +159,9 @@ def test_pack_copies_the_newest_ema_checkpoint_with_its_card(tiny_run, tmp_path,
     assert (d / "model.safetensors").read_bytes() == (ckpt / "model.safetensors").read_bytes()
     card = json.loads((d / "card.json").read_text())
     assert card["task"] == "pusht" and card["method"] == "dp" and card["policy_type"] == "dp"
-    assert card["source"] == {"run": str(tiny_run), "checkpoint": "step_0000002", "step": 2, "weights": "ema"}
+    assert card["source"] == {"run": tiny_run.name, "checkpoint": "step_0000002", "step": 2, "weights": "ema"}
+    # the card ships with the package: no folder of the packing machine in it
+    assert str(tiny_run.parent) not in json.dumps(card) and str(tiny_run.parent) not in (d / "README.md").read_text()
     assert card["training"]["seed"] == 3 and card["training"]["steps"] == 2 and card["commit"] == "abc1234"
     assert "equibot train --task pusht --method dp" in card["training"]["command"] and "--steps 2" in card["training"]["command"]
     assert card["size_bytes"] == (d / "config.json").stat().st_size + (d / "model.safetensors").stat().st_size

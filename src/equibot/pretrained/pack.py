@@ -95,9 +95,15 @@ def _utc(ts: float | None = None) -> str:
     return t.replace(microsecond=0).isoformat().replace("+00:00", "Z")
 
 
+def _portable(path: str | Path | None) -> str | None:
+    """A path as a card records it: its last component only, since the packing machine's folders
+    mean nothing on a user's (the card ships inside the package)."""
+    return None if path is None else Path(path).name
+
+
 def _train_command(run: dict[str, Any], train: dict[str, Any], run_dir: Path) -> str:
-    parts = ["equibot train", f"--task {run.get('task')}", f"--method {run.get('method')}", f"--data {run.get('data')}",
-             f"--run {run_dir}", f"--seed {run.get('seed', 0)}"]
+    parts = ["equibot train", f"--task {run.get('task')}", f"--method {run.get('method')}",
+             f"--data {_portable(run.get('data'))}", f"--run {_portable(run_dir)}", f"--seed {run.get('seed', 0)}"]
     if run.get("num_demos") is not None:
         parts.append(f"--num-demos {run['num_demos']}")
     for key, flag in (("steps", "--steps"), ("batch_size", "--batch-size"), ("lr", "--lr")):
@@ -220,9 +226,9 @@ def pack(run_dir: str | os.PathLike, name: str, checkpoint: str | int | None = N
             "task": run.get("task"),
             "method": run.get("method"),
             "policy_type": meta.get("policy_type"),
-            "source": {"run": str(run_dir), "checkpoint": ckpt.name, "step": step, "weights": "ema"},
+            "source": {"run": _portable(run_dir), "checkpoint": ckpt.name, "step": step, "weights": "ema"},
             "training": {"command": _train_command(run, train, run_dir), "seed": run.get("seed"),
-                         "num_demos": run.get("num_demos"), "data": run.get("data"),
+                         "num_demos": run.get("num_demos"), "data": _portable(run.get("data")),
                          **{k: train[k] for k in _TRAIN_KEYS if k in train}},
             "commit": commit,
             "packed_with": {"equibot": __version__, "commit": _git_commit(Path(__file__).resolve().parent)},
