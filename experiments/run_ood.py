@@ -9,8 +9,9 @@ jobs and continues the rest):
    torch threads, default one) and ``--gpus-per-job`` GPUs (default none);
 3. evaluation of every run on every setup with the same fixed episode seeds (``equibot eval``), each
    run as soon as its training is done;
-4. the report: ``results.json``, ``results.md`` and ``results.png`` in the output directory, plus
-   ``run_info.json`` with the command, machine, durations and date.
+4. the report: ``results.json``, ``results.md`` and ``results.png`` in the output directory, the
+   per-episode ``records.jsonl`` they are computed from (``equibot report --records`` recomputes
+   them), plus ``run_info.json`` with the command, machine, durations and date.
 
 Jobs run on a local Ray instance of ``--jobs`` x ``--cpus-per-job`` CPUs, or on a running cluster
 with ``--address auto`` (the work folder must then be on a filesystem all nodes share). Each job's
@@ -51,7 +52,8 @@ def sweep_jobs(args, work: Path) -> tuple[list, dict]:
     jobs = [Job("demos", ["equibot", "demos", "--task", args.task, "--num", str(args.demos), "--out", str(data),
                           "--workers", str(demo_workers)],
                 job_log(work, "demos"), done=lambda: demos_done(data, args.demos), cpus=demo_workers)]
-    runs = {(m, s): work / f"{m}_s{s}" for m in args.methods for s in args.seeds}
+    runs = {(m, s): work / f"{m}_s{s}" for m in args.methods
+            for s in (args.seeds[:1] if m in args.first_seed_only else args.seeds)}
     for (m, s), run in runs.items():
         name = f"{m}_s{s}"
 
@@ -85,6 +87,9 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=3000)
     add_training_options(ap)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    ap.add_argument("--first-seed-only", nargs="+", default=[], metavar="METHOD",
+                    help="methods trained with the first of --seeds only (e.g. the ablations of a comparison whose "
+                         "main methods get every seed)")
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--checkpoints", type=int, default=1)
     ap.add_argument("--eval-workers", type=int, default=1,
@@ -93,6 +98,8 @@ def main() -> None:
     add_sweep_options(ap)
     args = ap.parse_args()
     check_sweep_options(args)
+    if set(args.first_seed_only) - set(args.methods):
+        ap.error(f"--first-seed-only names methods not in --methods: {sorted(set(args.first_seed_only) - set(args.methods))}")
     forward_stop_signals()
 
     out, work = Path(args.out), Path(args.work)
@@ -107,6 +114,7 @@ def main() -> None:
     run_sweep(jobs, args, info, info_path)
     info["training_s_from_metrics"] = {f"{m}_s{s}": training_seconds(run) for (m, s), run in runs.items()}
     sh(EQUIBOT + ["report", "--runs", *map(str, runs.values()), "--out", str(out), "--setups", *args.setups,
+                  "--save-records", str(out / "records.jsonl"),
                   "--title", f"{args.task}: {args.demos} demos, {args.steps} steps, seeds {args.seeds}, "
                              f"{args.episodes} episodes/setup"], work / "log.txt")
     durations["total_this_invocation"] = time.perf_counter() - t0

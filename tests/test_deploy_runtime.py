@@ -285,6 +285,10 @@ def test_the_latency_experiment_script_runs_on_a_tiny_policy(tiny_pusht_policy, 
         for k in (0, 1):
             cell = results["pusht"]["equibot"][setup][f"latency_{k}"]
             assert set(cell) == {"rule", "no_rule"}
-            assert all(set(c) == {"mean", "std", "success_rate", "n"} and c["n"] == 2 for c in cell.values())
+            assert all({"mean", "std", "success_rate", "n"} <= set(c) and c["n"] == 2 for c in cell.values())
+    # the table is recomputed from the per-episode records beside it
+    from equibot.evaluation.records import aggregate_records, read_records
+
+    assert aggregate_records(read_records(tmp_path / "records.jsonl")) == results
     e2e = json.loads((tmp_path / "e2e_latency.json").read_text())["policies"]["pusht:equibot"]
     assert e2e["first_action_ms"]["n"] >= 1 and e2e["computed_ms"]["p50"] > 0

@@ -350,7 +350,9 @@ def test_evaluate_run_and_aggregate(task, tiny_equibot, tmp_path):
     assert len(list((run / "eval" / "videos").glob("*.gif"))) == 2  # one per setup, newest checkpoint
     agg = aggregate({"equibot": [run]}, ["original", "RSP"])
     assert agg["equibot"]["RSP"]["n"] == 4
-    assert agg["equibot"]["original"] == summarize(out["original"])
+    cell = agg["equibot"]["original"]
+    assert {k: cell[k] for k in summarize(out["original"])} == summarize(out["original"])
+    assert cell["train_seeds"] == {"none": {k: cell[k] for k in ("mean", "success_rate", "n")}}  # no run.json here
 
 
 def test_evaluate_run_one_intermediate_step(task, tiny_equibot, tmp_path):

@@ -11,8 +11,8 @@ late). Always ``Ha`` actions per chunk.
 
 Writes ``--out`` (default experiments/deploy/results.json)::
 
-    {task: {method: {setup: {"latency_<k>": {"rule": {mean, std, success_rate, n},
-                                             "no_rule": {mean, std, success_rate, n}}}}}}
+    {task: {method: {setup: {"latency_<k>": {"rule": {mean, std, success_rate, n, ...},
+                                             "no_rule": {mean, std, success_rate, n, ...}}}}}}
 
 and, unless ``--no-e2e``, ``e2e_latency.json`` next to it: the runtime in real time on this CPU
 with no injected latency, per policy, the time from an observation to the first action of the
@@ -21,7 +21,11 @@ chunk predicted from it (``first_action_ms``), to the chunk's acceptance at a co
 transport and inference, without the wait for the next tick),
 p50 / p90 / max over the chunks of ``--e2e-steps`` control periods, with the CPU's name.
 
-Results are written after every cell; re-running with the same ``--out`` skips the cells there.
+Every episode is recorded in ``records.jsonl`` next to ``--out`` (cells ``[task, method, setup,
+"latency_<k>", "rule" | "no_rule"]``, :mod:`equibot.evaluation.records`); ``--out`` is computed from
+those records (``equibot report --records`` recomputes it) and both are written after every cell;
+re-running with the same ``--out`` skips the cells recorded there. At ``k = 0`` the two schedules are
+the same (each chunk from its action 0), so those episodes are played once and recorded under both.
 """
 
 from __future__ import annotations
@@ -35,6 +39,9 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from equibot.evaluation.records import aggregate_records, read_records, write_records
+from equibot.evaluation.stats import summarize
 
 
 def parse_policy(spec: str) -> tuple[str, str, str]:
@@ -69,10 +76,13 @@ def write_json(path: Path, data: dict) -> None:
     tmp.replace(path)
 
 
-def cell(episodes: list[dict]) -> dict:
-    scores = np.array([e["score"] for e in episodes], dtype=np.float64)
-    return {"mean": float(scores.mean()), "std": float(scores.std()), "success_rate": float(np.mean([e["success"] for e in episodes])),
-            "n": len(episodes)}
+def run_of(directory: str) -> tuple[str | None, int | None]:
+    """The training run a checkpoint directory belongs to (``RUN/checkpoints/step_N``): its name and seed."""
+    meta = Path(directory).parent.parent / "run.json"
+    if not meta.is_file():
+        return None, None
+    seed = json.loads(meta.read_text()).get("seed")
+    return meta.parent.name, None if seed is None else int(seed)
 
 
 def percentiles(xs: list[float]) -> dict:
@@ -104,7 +114,8 @@ def main(argv: list[str] | None = None) -> None:
 
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    results = json.loads(out.read_text()) if out.exists() else {}
+    records_path = out.with_name("records.jsonl")
+    records = read_records(records_path) if records_path.exists() else []
     if a.e2e_only and a.no_e2e:
         raise SystemExit("run_latency.py: error: --e2e-only and --no-e2e exclude each other")
     policies = [parse_policy(s) for s in a.policy]
@@ -112,16 +123,19 @@ def main(argv: list[str] | None = None) -> None:
     for task_name, method, directory in [] if a.e2e_only else policies:
         task = get_task(task_name)
         task.check_setups(a.setups)
+        run, train_seed = run_of(directory)
         with Runtime(policy=directory, sample_seed=a.sample_seed, threads=a.threads) as rt:
             ha = rt.info["action_horizon"]
             for setup in a.setups:
                 for k in a.latencies:
                     if k >= ha:
                         raise SystemExit(f"run_latency.py: error: latency {k} periods needs Ha > {k}; {directory} has Ha={ha}")
-                    for rule in ("rule", "no_rule"):
-                        slot = results.setdefault(task_name, {}).setdefault(method, {}).setdefault(setup, {}).setdefault(f"latency_{k}", {})
-                        if rule in slot and slot[rule]["n"] == a.episodes:
+                    # At k = 0 both schedules execute each chunk from its action 0: played once, recorded under both.
+                    for rule in ("rule",) if k == 0 else ("rule", "no_rule"):
+                        cells = [[task_name, method, setup, f"latency_{k}", r] for r in (("rule", "no_rule") if k == 0 else (rule,))]
+                        if all(sum(r["cell"] == c for r in records) >= a.episodes for c in cells):
                             continue
+                        records = [r for r in records if r["cell"] not in cells]  # a partial cell is replayed whole
                         episodes = []
                         for seed in range(a.first_seed, a.first_seed + a.episodes):
                             robot = SimRobot(task, setup, seed)
@@ -131,11 +145,17 @@ def main(argv: list[str] | None = None) -> None:
                                 robot.close()
                             if r["error"]:
                                 raise SystemExit(f"run_latency.py: error: {task_name} {method} {setup} k={k} seed {seed}: {r['error']}")
-                            episodes.append(r)
-                        slot[rule] = cell(episodes)
-                        write_json(out, results)
-                        print(f"{task_name} {method} {setup} latency {k} {rule}: {slot[rule]['mean']:.3f} ± {slot[rule]['std']:.3f} "
-                              f"(success {slot[rule]['success_rate']:.2f}, n={a.episodes})", flush=True)
+                            episodes.append({"seed": seed, "score": float(r["score"]), "success": bool(r["success"]),
+                                             "steps": int(r["steps"])})
+                        records += [{"cell": c, "run": run, "train_seed": train_seed, **e}
+                                    for c in cells for e in episodes]
+                        write_records(records_path, records)
+                        write_json(out, aggregate_records(records))
+                        c = summarize(episodes)
+                        print(f"{task_name} {method} {setup} latency {k} {'/'.join(x[-1] for x in cells)}: {c['mean']:.3f} ± "
+                              f"{c['std']:.3f} (success {c['success_rate']:.2f}, n={a.episodes})", flush=True)
+    if records:
+        write_json(out, aggregate_records(records))
     if not a.no_e2e:
         e2e_path = out.with_name("e2e_latency.json")
         e2e = {"cpu": cpu_name(), "cores": os.cpu_count(), "threads": a.threads, "python": sys.version.split()[0],

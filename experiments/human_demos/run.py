@@ -11,7 +11,8 @@ Steps, each resumable (re-running the same command skips what is done):
 5. ``equibot eval`` of each run on ``--setups`` with the same fixed episode seeds;
 6. ``results.json`` with labels ``equibot_human``, ``equibot_scripted``, ``dp_human``:
    ``{label: {setup: {mean, std, success_rate, n, ...}}}`` (``equibot.evaluation.protocol.aggregate``),
-   plus ``run_info.json`` (command, settings, step durations).
+   with the per-episode ``records.jsonl`` it is computed from (``equibot report --records`` recomputes
+   it), plus ``run_info.json`` (command, settings, step durations).
 
 ``--dry-run`` prints the commands without running them.
 """
@@ -64,7 +65,7 @@ def main() -> None:
                            "--seed", str(a.seed), "--steps", str(a.steps), "--lr", str(a.lr), "--state-every", "500"]
         if a.compile and method == "equibot":
             train.append("--compile")
-        if (run / "checkpoints").is_dir() and not a.dry_run:
+        if (run / "run.json").is_file() and not a.dry_run:  # started before: continue it
             train.append("--resume")
         steps.append((f"train {label}", train, a.threads))
         if all((run / "eval" / f"{s}.json").is_file() for s in a.setups) and not a.dry_run:
@@ -85,9 +86,11 @@ def main() -> None:
         sh(cmd, log, threads=threads)
         durations[name] = round(time.perf_counter() - t0, 1)
 
-    from equibot.evaluation.protocol import aggregate
+    from equibot.evaluation.records import aggregate_records, records_from_runs, write_records
 
-    results = aggregate({label: [work / f"{label}_s{a.seed}"] for label in RUNS}, a.setups)
+    records = records_from_runs({label: [work / f"{label}_s{a.seed}"] for label in RUNS}, a.setups)
+    write_records(out / "records.jsonl", records)
+    results = aggregate_records(records)
     (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
     info = {"command": " ".join(sys.argv), "settings": vars(a), "durations_s": durations,
             "date": time.strftime("%Y-%m-%d %H:%M:%S %Z")}

@@ -374,11 +374,39 @@ def _group_runs(paths: list[str]) -> dict[str, list[Path]]:
 
 def cmd_report(a: argparse.Namespace) -> None:
     from .evaluation.protocol import aggregate
+    from .evaluation.records import aggregate_records, read_records, records_from_runs, write_records
     from .evaluation.report import write_results
 
+    a.setups_given = a.setups is not None
+    if a.setups is None:
+        a.setups = list(PAPER_SETUPS)
+    if (a.runs is None) == (a.records is None):
+        raise ValueError("give --runs RUN_DIR ... (evaluated training runs) or --records FILE (an experiment's "
+                         "per-episode records), exactly one")
+    if a.records is not None:
+        if a.save_records:
+            raise ValueError("--save-records exports the records of --runs; with --records they exist already")
+        rows = read_records(Path(a.records))
+        if a.setups_given:
+            rows = [r for r in rows if r["cell"][-1] in a.setups]
+            if not rows:
+                raise ValueError(f"{a.records} holds no records for setups {a.setups}")
+        results = aggregate_records(rows)
+        if all(len(r["cell"]) == 2 for r in rows):
+            print(write_results(results, Path(a.out), title=a.title))
+        else:  # a deeper schema (e.g. the deployment experiment's): results.json only
+            from .io import atomic_write_text
+
+            Path(a.out).mkdir(parents=True, exist_ok=True)
+            atomic_write_text(Path(a.out) / "results.json", json.dumps(results, indent=2) + "\n")
+            print(f"{Path(a.out) / 'results.json'}: {len({tuple(r['cell']) for r in rows})} cells from {len(rows)} records")
+        return
     groups = _group_runs(a.runs)
     results = aggregate(groups, a.setups)
     print(write_results(results, Path(a.out), title=a.title))
+    if a.save_records:
+        n = write_records(Path(a.save_records), records_from_runs(groups, a.setups))
+        print(f"{a.save_records}: {n} episode records (`equibot report --records {a.save_records} --out DIR` recomputes the table)")
 
 
 # ------------------------------------------------------------------------------------- pretrained
@@ -813,9 +841,14 @@ def build_parser() -> argparse.ArgumentParser:
     pt.set_defaults(func=cmd_pretrained)
 
     r = sub.add_parser("report", help="aggregate evaluated runs into results.json, a markdown table and a bar chart")
-    r.add_argument("--runs", required=True, nargs="+", help="run directories (grouped by the method in run.json)")
+    r.add_argument("--runs", nargs="+", default=None, help="run directories (grouped by the method in run.json)")
+    r.add_argument("--records", default=None, metavar="FILE",
+                   help="an experiment's per-episode records (JSON lines, equibot.evaluation.records) instead of runs: "
+                        "recomputes its results.json from the repository alone")
+    r.add_argument("--save-records", default=None, metavar="FILE", help="with --runs: also write their per-episode records")
     r.add_argument("--out", required=True, help="output directory")
-    r.add_argument("--setups", nargs="+", default=list(PAPER_SETUPS), choices=SETUP_CHOICES)
+    r.add_argument("--setups", nargs="+", default=None, choices=SETUP_CHOICES,
+                   help=f"default: {' '.join(PAPER_SETUPS)} for --runs, every setup in the file for --records")
     r.add_argument("--title", default="OOD evaluation")
     r.set_defaults(func=cmd_report)
 

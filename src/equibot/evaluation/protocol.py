@@ -37,7 +37,7 @@ from .rollout import evaluate
 from .seeds import TEST_SEEDS, episode_seeds
 from .stats import summarize
 
-__all__ = ["evaluate_run", "aggregate", "list_checkpoints", "eval_file", "EVAL_FORMAT"]
+__all__ = ["evaluate_run", "aggregate", "read_run_episodes", "list_checkpoints", "eval_file", "EVAL_FORMAT"]
 
 EVAL_FORMAT = "equibot-eval"
 EVAL_VERSION = 1
@@ -207,7 +207,11 @@ def _read_partial(path: Path, settings: dict) -> dict[str, dict[str, dict]]:
     return data["episodes"]
 
 
-def _read_episodes(run_dir: Path, setup: str) -> tuple[list[dict], list[int]]:
+def read_run_episodes(run_dir: Path, setup: str) -> tuple[list[dict], list[int]]:
+    """The stored episodes of ``run_dir`` on ``setup`` and the episode seeds it was evaluated on.
+
+    Raises ``FileNotFoundError`` / ``ValueError`` naming the file and the ``equibot eval`` command that
+    (re)produces it, also when a checkpoint it scored is gone or was replaced."""
     path = eval_file(run_dir, setup)
     if not path.is_file():
         raise FileNotFoundError(
@@ -254,27 +258,26 @@ def aggregate(runs: dict[str, Sequence[Path]], setups: Sequence[str]) -> dict:
         setups: the setups to aggregate.
 
     Returns:
-        ``{method: {setup: summarize(all episodes of all its runs)}}``.
+        ``{method: {setup: cell}}``, each cell :func:`~equibot.evaluation.stats.summarize` of all
+        episodes of all its runs plus the per-training-seed numbers of
+        :func:`equibot.evaluation.records.aggregate_records` (``train_seeds``, ``seed_mean``, ``seed_std``).
 
     Raises:
         FileNotFoundError: naming the missing ``eval/<setup>.json`` and the ``equibot eval`` command
         that produces it. A warning is issued when runs were evaluated on different seed lists
         (then methods did not see the same scenes).
     """
-    results: dict[str, dict] = {}
+    from .records import aggregate_records, records_from_runs
+
     seed_lists: dict[str, dict[tuple[int, ...], list[str]]] = {}
     for method, dirs in runs.items():
-        dirs = list(dirs)
-        if not dirs:
+        if not list(dirs):
             raise ValueError(f"method {method!r} has no runs to aggregate")
-        results[method] = {}
-        for setup in setups:
-            pooled: list[dict] = []
-            for run_dir in dirs:
-                eps, seeds = _read_episodes(Path(run_dir), setup)
-                pooled.extend(eps)
+        for run_dir in dirs:
+            for setup in setups:
+                _, seeds = read_run_episodes(Path(run_dir), setup)
                 seed_lists.setdefault(setup, {}).setdefault(tuple(seeds), []).append(str(run_dir))
-            results[method][setup] = summarize(pooled)
+    results = aggregate_records(records_from_runs(runs, setups))
     for setup, lists in seed_lists.items():
         if len(lists) > 1:
             desc = "; ".join(f"{len(v)} run(s) with {len(k)} seeds from {k[0] if k else '-'} (e.g. {v[0]})" for k, v in lists.items())

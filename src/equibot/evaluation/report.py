@@ -104,6 +104,22 @@ def _markdown(results: dict, methods: list[str], setups: list[str], title: str, 
         "(pooled over training seeds × checkpoints × episodes). 95 % intervals are in results.json."
     )
     lines.append("")
+    multi = [m for m in methods if any(len(c.get("train_seeds", {})) > 1 for c in results[m].values())]
+    if multi:
+        lines += ["Across training seeds: mean ± std of the per-seed mean scores (population std), and each seed's mean.", ""]
+        lines.append("| Method | " + " | ".join(setup_display_name(s) for s in setups) + " |")
+        lines.append("|---|" + "---|" * len(setups))
+        for m in multi:
+            cells = []
+            for s in setups:
+                c = results[m].get(s)
+                if c is None or "train_seeds" not in c:
+                    cells.append("—")
+                    continue
+                per = ", ".join(f"{v['mean']:.3f}" for v in c["train_seeds"].values())
+                cells.append(f"{c['seed_mean']:.3f} ± {c['seed_std']:.3f} [{per}]")
+            lines.append(f"| {method_display_name(m)} | " + " | ".join(cells) + " |")
+        lines.append("")
     return "\n".join(lines)
 
 
