@@ -292,3 +292,12 @@ def test_the_latency_experiment_script_runs_on_a_tiny_policy(tiny_pusht_policy, 
     assert aggregate_records(read_records(tmp_path / "records.jsonl")) == results
     e2e = json.loads((tmp_path / "e2e_latency.json").read_text())["policies"]["pusht:equibot"]
     assert e2e["first_action_ms"]["n"] >= 1 and e2e["computed_ms"]["p50"] > 0
+
+
+def test_the_inference_process_runs_the_chosen_backend(tiny_pusht_policy):
+    from equibot.deploy.runtime import _LocalBackend
+
+    assert _LocalBackend(str(tiny_pusht_policy), {}, "bf16").policy._inference_backend.name == "bf16"
+    assert _LocalBackend(str(tiny_pusht_policy), {}).policy._inference_backend.name == "eager"
+    with pytest.raises(ValueError, match="equibot serve --backend"):
+        Runtime(server="tcp://127.0.0.1:1", inference_backend="fewcol")

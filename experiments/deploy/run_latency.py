@@ -104,6 +104,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--max-steps", type=int, default=None, help="commands per episode at most (a quick check; default the task's horizon)")
     p.add_argument("--sample-seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1, help="torch threads for inference")
+    p.add_argument("--backend", default="eager", help="the inference back-end of the scored runs (equibot eval --backend; "
+                                                      "the end-to-end measurement uses it too)")
     p.add_argument("--e2e-steps", type=int, default=100, help="control periods of the real-time latency measurement")
     p.add_argument("--no-e2e", action="store_true", help="skip the end-to-end latency measurement")
     p.add_argument("--e2e-only", action="store_true",
@@ -124,7 +126,7 @@ def main(argv: list[str] | None = None) -> None:
         task = get_task(task_name)
         task.check_setups(a.setups)
         run, train_seed = run_of(directory)
-        with Runtime(policy=directory, sample_seed=a.sample_seed, threads=a.threads) as rt:
+        with Runtime(policy=directory, sample_seed=a.sample_seed, threads=a.threads, inference_backend=a.backend) as rt:
             ha = rt.info["action_horizon"]
             for setup in a.setups:
                 for k in a.latencies:
@@ -158,11 +160,12 @@ def main(argv: list[str] | None = None) -> None:
         write_json(out, aggregate_records(records))
     if not a.no_e2e:
         e2e_path = out.with_name("e2e_latency.json")
-        e2e = {"cpu": cpu_name(), "cores": os.cpu_count(), "threads": a.threads, "python": sys.version.split()[0],
+        e2e = {"cpu": cpu_name(), "cores": os.cpu_count(), "threads": a.threads, "backend": a.backend, "python": sys.version.split()[0],
                "measured": time.strftime("%Y-%m-%d"), "policies": {}}
         for task_name, method, directory in policies:
             task = get_task(task_name)
-            with Runtime(policy=directory, sample_seed=a.sample_seed, threads=a.threads, realtime=True) as rt:
+            with Runtime(policy=directory, sample_seed=a.sample_seed, threads=a.threads, realtime=True,
+                         inference_backend=a.backend) as rt:
                 robot = SimRobot(task, "original", 0, realtime=True)
                 try:
                     r = rt.run_episode(robot, 0, latency_ms=0.0, max_steps=a.e2e_steps)

@@ -507,6 +507,8 @@ def cmd_serve(a: argparse.Namespace) -> None:
     directory = resolve_policy_dir(a.policy)
     overrides = {"num_inference_steps": a.steps} if a.steps else {}
     policy = load_policy(directory, **overrides).eval()
+    if a.backend != "eager":
+        policy.optimize_for_inference(a.backend)
     service = PolicyService(policy, token=token, max_sessions=a.max_sessions)
     with PolicyServer(service, host=a.host, port=a.port, max_request_bytes=a.max_request_mb * 2**20) as server:
         cfg = policy.config
@@ -616,7 +618,7 @@ def cmd_deploy(a: argparse.Namespace) -> None:
     episodes = []
     try:
         with Runtime(policy=policy, server=a.server, token=token, sample_seed=a.sample_seed, overrides=overrides,
-                     threads=a.threads, realtime=realtime) as rt:
+                     threads=a.threads, realtime=realtime, inference_backend=a.backend) as rt:
             info = rt.info
             print(f"deploying {info.get('policy_type')} from {a.server or policy} on {a.task} ({a.setup}); {mode}, latency rule "
                   f"{'off' if a.no_latency_rule else 'on'} (Ho={info['obs_horizon']}, Hp={info['pred_horizon']}, "
@@ -721,6 +723,12 @@ def cmd_data(a: argparse.Namespace) -> None:
 
 
 # ------------------------------------------------------------------------------------- parser
+BACKEND_CHOICES = ["eager", "bf16", "compile", "onnxruntime", "fewcol"]
+BACKEND_HELP = ("where the policies' noise-prediction network runs (policy.optimize_for_inference; onnxruntime needs "
+                "the onnx extra; fewcol, the hand-written batch-1 CPU kernel, needs an x86-64 CPU with AVX2/FMA, a C "
+                "compiler and one torch thread)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .evaluation.seeds import TEST_SEEDS, VALIDATION_SEEDS
     from .tasks import METHODS, task_names
@@ -813,10 +821,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--independent-noise", action="store_true",
                    help="do not rotate the diffusion noise with a rotated scene (by default it is, which pairs each "
                         "rotated episode with the same seed's original one and changes no method's score distribution)")
-    e.add_argument("--backend", default="eager", choices=["eager", "bf16", "compile", "onnxruntime", "fewcol"],
-                   help="where the policies' noise-prediction network runs (policy.optimize_for_inference; "
-                        "onnxruntime needs the onnx extra; fewcol, the hand-written batch-1 CPU kernel, needs an "
-                        "x86-64 CPU with AVX2/FMA, a C compiler and one torch thread)")
+    e.add_argument("--backend", default="eager", choices=BACKEND_CHOICES, help=BACKEND_HELP)
     e.set_defaults(func=cmd_eval)
 
     pt = sub.add_parser("pretrained", help="list pretrained policies, or pack a run's checkpoint as one",
@@ -869,6 +874,7 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--token", default=None, help="shared secret clients must send (default: $EQUIBOT_SERVE_TOKEN)")
     sv.add_argument("--steps", type=int, default=None, metavar="K", help="denoising steps (default: the checkpoint's)")
     sv.add_argument("--threads", type=int, default=None, help="torch threads for inference (default: torch's)")
+    sv.add_argument("--backend", default="eager", choices=BACKEND_CHOICES, help=BACKEND_HELP)
     sv.add_argument("--max-sessions", type=int, default=64, help="open sessions at most (idle ones expire after 10 min)")
     sv.add_argument("--max-request-mb", type=int, default=16, help="largest request accepted, MiB (default 16)")
     sv.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
@@ -935,6 +941,7 @@ def build_parser() -> argparse.ArgumentParser:
     dp.add_argument("--max-steps", type=int, default=None, help="commands per episode at most (default: the task's horizon)")
     dp.add_argument("--steps", type=int, default=None, metavar="K", help="denoising steps (default: the checkpoint's)")
     dp.add_argument("--threads", type=int, default=None, help="torch threads for inference (default: torch's)")
+    dp.add_argument("--backend", default="eager", choices=BACKEND_CHOICES, help=BACKEND_HELP)
     dp.add_argument("--out", default=None, help="results JSON (default runs/deploy/<task>_<setup>.json)")
     dp.set_defaults(func=cmd_deploy)
 

@@ -141,7 +141,7 @@ def _observation_main(in_q: Any, out_q: Any, segment: Callable[[Frame], np.ndarr
 class _LocalBackend:
     """A policy in this process; noise drawn per episode as :func:`evaluate` draws it."""
 
-    def __init__(self, policy: Any, overrides: dict[str, Any]):
+    def __init__(self, policy: Any, overrides: dict[str, Any], inference_backend: str = "eager"):
         import torch
 
         from ..evaluation.rollout import _call_style, _needs_step_noise, _policy_dtype_device
@@ -152,6 +152,8 @@ class _LocalBackend:
             policy = load_policy(policy, **overrides)
         if hasattr(policy, "eval"):
             policy.eval()
+        if inference_backend != "eager":
+            policy.optimize_for_inference(inference_backend)
         self.policy, self.torch = policy, torch
         cfg = policy.config
         self.style = _call_style(policy)
@@ -250,7 +252,7 @@ def _inference_main(source: dict[str, Any], in_q: Any, out_q: Any, realtime: boo
         if source.get("server"):
             backend: Any = _ServerBackend(source["server"], source.get("token"), source.get("request_timeout_s", 5.0))
         else:
-            backend = _LocalBackend(source["policy"], source.get("overrides") or {})
+            backend = _LocalBackend(source["policy"], source.get("overrides") or {}, source.get("inference_backend", "eager"))
     except Exception as e:  # noqa: BLE001 - reported to the executor, which says what failed
         out_q.put(("fatal", f"{type(e).__name__}: {e}"))
         return
@@ -340,6 +342,8 @@ class Runtime:
         startup_timeout_s: how long loading the policy (or reaching the server) may take.
         realtime: the clock of the runs (see the module docstring); :meth:`run_episode` needs
             ``latency_ms`` in real time and ``latency_periods`` in lockstep.
+        inference_backend: a local policy's ``optimize_for_inference`` back-end (``"eager"``,
+            ``"fewcol"``, ``"onnxruntime"``, ...), applied in the inference process.
 
     Use as a context manager; :meth:`run_episode` starts the processes if they are not running.
     """
@@ -347,11 +351,13 @@ class Runtime:
     def __init__(self, policy: Any = None, server: str | None = None, token: str | None = None,
                  segment: Callable[[Frame], np.ndarray] | None = None, sample_seed: int = 0, paired_noise: bool = True,
                  overrides: dict[str, Any] | None = None, threads: int | None = None, request_timeout_s: float = 5.0,
-                 startup_timeout_s: float = 300.0, realtime: bool = False):
+                 startup_timeout_s: float = 300.0, realtime: bool = False, inference_backend: str = "eager"):
         if (policy is None) == (server is None):
             raise ValueError("give either a policy (a checkpoint directory or a policy object) or a server address")
+        if server is not None and inference_backend != "eager":
+            raise ValueError("inference_backend applies to a local policy; choose the server's with `equibot serve --backend`")
         self.source = {"policy": policy, "server": server, "token": token, "overrides": dict(overrides or {}),
-                       "threads": threads, "request_timeout_s": float(request_timeout_s)}
+                       "threads": threads, "request_timeout_s": float(request_timeout_s), "inference_backend": inference_backend}
         self.segment, self.sample_seed, self.paired_noise = segment, int(sample_seed), bool(paired_noise)
         self.startup_timeout_s, self.realtime = float(startup_timeout_s), bool(realtime)
         self.info: dict[str, Any] | None = None
