@@ -209,8 +209,12 @@ def test_eval_of_a_pretrained_policy_writes_results_in_the_experiments_schema(ro
         record = json.loads((out / f"{setup}.json").read_text())
         assert record["seeds"] == [TEST_SEEDS.start, TEST_SEEDS.start + 1] == [e["seed"] for e in record["episodes"]]
         assert record["policy"] == "pretrained:pusht/tiny" and record["task"] == "pusht" and record["max_episode_steps"] == 8
-        assert CELL_KEYS <= set(cell) and cell["n"] == 2 and cell == json.loads(json.dumps(summarize(record["episodes"])))
+        expected = json.loads(json.dumps(summarize(record["episodes"])))
+        assert CELL_KEYS <= set(cell) and cell["n"] == 2 and {k: cell[k] for k in expected} == expected
     assert (out / "results.md").is_file()
+    from equibot.evaluation.records import aggregate_records, read_records
+
+    assert aggregate_records(read_records(out / "records.jsonl")) == results  # the table, from its records
 
     # resumable: finished setups are not played again, an interrupted one continues from its kept episodes
     calls = []

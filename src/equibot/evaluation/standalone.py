@@ -17,6 +17,8 @@ the results go to ``out_dir``:
   ``score``, ``success``, ``steps``}, ...]) plus ``policy`` (what was evaluated, e.g.
   ``"pretrained:pusht/equibot"``), ``label``, ``policy_sha256`` (of its ``model.safetensors``) and
   ``max_episode_steps``;
+* ``out_dir/records.jsonl``: the same episodes as records of this call's setups
+  (:mod:`equibot.evaluation.records`; ``equibot report --records`` recomputes ``results.json``);
 * ``out_dir/videos/<setup>_seed<seed>_score<score>.gif`` for the first ``num_videos`` seeds.
 
 Resumable and interrupt-safe: every finished episode is kept in ``out_dir/.<setup>.partial.json``
@@ -32,11 +34,11 @@ from pathlib import Path
 from typing import Sequence
 
 from ..io import atomic_write_text
+from .records import aggregate_records, write_records
 from ..tasks import TaskSpec
 from .protocol import EVAL_FORMAT, EVAL_VERSION, _read_partial, checkpoint_sha256
 from .rollout import evaluate
 from .seeds import TEST_SEEDS, episode_seeds
-from .stats import summarize
 
 __all__ = ["evaluate_policy", "RESULTS_NAME"]
 
@@ -129,13 +131,13 @@ def evaluate_policy(
     out_dir.mkdir(parents=True, exist_ok=True)
     video_dir = out_dir / "videos"
     policy = None
-    results: dict[str, dict] = {}
+    results: dict[str, list[dict]] = {}  # setup -> episodes
     for setup in setups:
         settings = {"task": task.name, "setup": setup, "seeds": seeds, "policy_sha256": sha, "sample_seed": int(sample_seed),
                     "noise": "paired" if paired_noise else "independent", "max_episode_steps": int(task.max_episode_steps)}
         done = existing.get(f"{setup}.json")
         if done is not None and {k: done.get(k) for k in settings} == settings:
-            results[setup] = summarize(done["episodes"])  # already played with these settings
+            results[setup] = done["episodes"]  # already played with these settings
             continue
         progress_file = out_dir / f".{setup}.partial.json"
         kept = _read_partial(progress_file, settings).get("policy", {})
@@ -157,7 +159,9 @@ def evaluate_policy(
                   "episodes": eps}
         atomic_write_text(out_dir / f"{setup}.json", json.dumps(record, indent=1) + "\n")
         progress_file.unlink(missing_ok=True)
-        results[setup] = summarize(eps)
-    table = {label: results}
+        results[setup] = eps
+    rows = [{"cell": [label, setup], "policy": spec, **ep} for setup, eps in results.items() for ep in eps]
+    write_records(out_dir / "records.jsonl", rows)
+    table = aggregate_records(rows)
     write_results(table, out_dir, title=f"{task.name}: {spec}", task_key=task.name)
     return table
