@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from equibot.cli import main
+from cli_errors import cli_error
 
 TINY = ["--steps", "3", "--batch-size", "4"]
 
@@ -24,17 +25,6 @@ def demos(tmp_path_factory):
 
 def _train(demos, run, *extra, method="equibot"):
     main(["train", "--task", "pusht", "--method", method, "--data", str(demos), "--run", str(run), *TINY, *extra])
-
-
-def _error(capsys, argv) -> str:
-    """The one-line error an argv gets (exit status 2, no traceback)."""
-    capsys.readouterr()
-    with pytest.raises(SystemExit) as e:
-        main(argv)
-    err = capsys.readouterr().err
-    assert e.value.code == 2, err
-    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
-    return err
 
 
 def _losses_of(text: str) -> list[tuple[int, float]]:
@@ -65,7 +55,7 @@ def test_the_same_command_twice_gives_bit_identical_checkpoints(demos, tmp_path)
 
 @pytest.mark.parametrize("num", ["100", "0"])
 def test_asking_for_more_demos_than_the_store_holds_says_how_many_it_holds(demos, tmp_path, capsys, num):
-    err = _error(capsys, ["train", "--task", "pusht", "--method", "dp", "--data", str(demos), "--run", str(tmp_path / "r"),
+    err = cli_error(capsys, ["train", "--task", "pusht", "--method", "dp", "--data", str(demos), "--run", str(tmp_path / "r"),
                           "--num-demos", num, *TINY])
     assert f"--num-demos {num}, but the store {demos} holds 3 demonstrations" in err
     assert not (tmp_path / "r").exists()  # nothing was written
@@ -78,7 +68,7 @@ def test_a_non_empty_run_directory_needs_resume_or_overwrite(demos, tmp_path, ca
     (run / "eval" / "original.json").write_text("{}")  # an old evaluation of this run
     before = _digest(run)
     metrics = (run / "metrics.jsonl").read_text()
-    err = _error(capsys, ["train", "--task", "pusht", "--method", "dp", "--data", str(demos), "--run", str(run), *TINY])
+    err = cli_error(capsys, ["train", "--task", "pusht", "--method", "dp", "--data", str(demos), "--run", str(run), *TINY])
     assert "already holds a training run; continue it with --resume, replace it with --overwrite" in err
     assert _digest(run) == before and (run / "metrics.jsonl").read_text() == metrics  # nothing lost or appended
     _train(demos, run, "--overwrite", method="dp")
@@ -87,7 +77,7 @@ def test_a_non_empty_run_directory_needs_resume_or_overwrite(demos, tmp_path, ca
     # --overwrite never deletes a directory that is not a run
     (tmp_path / "notes").mkdir()
     (tmp_path / "notes" / "todo.txt").write_text("keep me")
-    err = _error(capsys, ["train", "--task", "pusht", "--method", "dp", "--data", str(demos), "--run", str(tmp_path / "notes"),
+    err = cli_error(capsys, ["train", "--task", "pusht", "--method", "dp", "--data", str(demos), "--run", str(tmp_path / "notes"),
                           "--overwrite", *TINY])
     assert "holds files but no training run" in err and (tmp_path / "notes" / "todo.txt").read_text() == "keep me"
 
@@ -104,12 +94,12 @@ def test_resume_refuses_what_is_not_this_run_and_names_the_difference(demos, tmp
         (["--method", "dp", "--run", str(run), "--num-demos", "2"], "it is a run with --num-demos None, not 2"),
     ]
     for extra, message in cases:
-        assert __import__("re").search(message, _error(capsys, base + extra)), extra
+        assert __import__("re").search(message, cli_error(capsys, base + extra)), extra
     # a changed layout (e.g. a task redefined between versions) is named
     meta = json.loads((run / "run.json").read_text())
     meta["policy_config"]["state_layout"] = meta["policy_config"]["state_layout"][:1]
     (run / "run.json").write_text(json.dumps(meta))
-    assert "different layout 'state_layout'" in _error(capsys, base + ["--method", "dp", "--run", str(run)])
+    assert "different layout 'state_layout'" in cli_error(capsys, base + ["--method", "dp", "--run", str(run)])
 
 
 def test_resume_of_a_finished_run_says_so_and_extends_only_when_asked(demos, tmp_path, capsys):
@@ -139,12 +129,12 @@ def test_report_refuses_scores_of_a_checkpoint_that_is_gone(demos, tmp_path, cap
     _train(demos, run, "--overwrite", "--seed", "1", method="dp")
     (run / "eval").mkdir()
     (run / "eval" / "original.json").write_text(json.dumps(record))
-    err = _error(capsys, report)
+    err = cli_error(capsys, report)
     assert "scored checkpoint step_0000003" in err and "has been replaced since" in err and "re-run `equibot eval" in err
     import shutil
 
     shutil.rmtree(run / "checkpoints" / "step_0000003")
-    assert "which no longer exists" in _error(capsys, report)
+    assert "which no longer exists" in cli_error(capsys, report)
 
 
 def _children(pid: int) -> set[int]:
@@ -213,7 +203,7 @@ def test_an_interrupted_eval_keeps_its_finished_episodes_and_prints_one_line(dem
                                                   ("--lr", "-1", "lr must be a positive learning rate, got -1.0")])
 def test_bad_training_settings_are_named_and_leave_no_run_behind(demos, tmp_path, capsys, flag, value, message):
     run = tmp_path / "r"
-    err = _error(capsys, ["train", "--task", "pusht", "--method", "dp", "--data", str(demos), "--run", str(run), flag, value])
+    err = cli_error(capsys, ["train", "--task", "pusht", "--method", "dp", "--data", str(demos), "--run", str(run), flag, value])
     assert message in err and not run.exists()  # so the corrected command needs no --overwrite
 
 
@@ -223,7 +213,7 @@ def test_resume_on_other_data_is_refused(demos, tmp_path, capsys):
     run, other = tmp_path / "r", tmp_path / "other.zarr"
     _train(demos, run, method="dp")
     shutil.copytree(demos, other)
-    err = _error(capsys, ["train", "--task", "pusht", "--method", "dp", "--data", str(other), "--run", str(run), "--resume"])
+    err = cli_error(capsys, ["train", "--task", "pusht", "--method", "dp", "--data", str(other), "--run", str(run), "--resume"])
     assert f"it was trained on --data {demos}, not {other}" in err
 
 
@@ -234,7 +224,7 @@ def test_eval_of_an_overwritten_checkpoint_is_one_line_naming_the_file(demos, tm
     data = bytearray(weights.read_bytes())
     data[-64:] = b"\xff" * 64  # the same size, NaN bit patterns in the last weight
     weights.write_bytes(bytes(data))
-    err = _error(capsys, ["eval", "--run", str(run), "--setups", "original", "--episodes", "1", "--workers", "1"])
+    err = cli_error(capsys, ["eval", "--run", str(run), "--setups", "original", "--episodes", "1", "--workers", "1"])
     assert f"{weights} is corrupt" in err and "SHA-256" in err
 
 

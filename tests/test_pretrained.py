@@ -19,6 +19,7 @@ from equibot.evaluation.stats import summarize
 from equibot.io import CheckpointError
 from equibot.pretrained import PATH_ENV, PretrainedNotFoundError
 from equibot.tasks import METHODS, build_policy, get_task
+from cli_errors import cli_error
 
 ROOT = Path(__file__).resolve().parents[1]
 FIXTURE = ROOT / "tests" / "data" / "pretrained_obs.npz"
@@ -72,16 +73,6 @@ def _obs(task, n: int = 8):
     return {"pc": 100 * torch.randn(1, 2, n, 3, generator=g), "state": 100 * torch.randn(1, 2, task.state_layout.size, generator=g)}
 
 
-def _error(capsys, argv) -> str:
-    capsys.readouterr()
-    with pytest.raises(SystemExit) as e:
-        main(argv)
-    err = capsys.readouterr().err
-    assert e.value.code == 2, err
-    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
-    return err
-
-
 # ------------------------------------------------------------------------------------- by name
 def test_a_policy_loads_by_name_and_predicts_as_saved(root, tiny_policy, task):
     assert pretrained.available(root) == ["pusht/tiny"]
@@ -110,9 +101,9 @@ def test_an_unknown_name_is_refused_with_the_available_ones(root, tmp_path, caps
             pretrained.path(bad)
     with pytest.raises(PretrainedNotFoundError, match="none are installed"):
         pretrained.path("pusht/tiny", root=tmp_path / "empty")
-    err = _error(capsys, ["eval", "--policy", "pretrained:pusht/nope", "--out", str(tmp_path / "o"), *EVAL_FAST])
+    err = cli_error(capsys, ["eval", "--policy", "pretrained:pusht/nope", "--out", str(tmp_path / "o"), *EVAL_FAST])
     assert "no pretrained policy 'pusht/nope'" in err and "pusht/tiny" in err.split("available:")[1]
-    err = _error(capsys, ["eval", "--policy", "pretrained:pusht/tiny", "--task", "fold", "--out", str(tmp_path / "o"), *EVAL_FAST])
+    err = cli_error(capsys, ["eval", "--policy", "pretrained:pusht/tiny", "--task", "fold", "--out", str(tmp_path / "o"), *EVAL_FAST])
     assert "was trained on task 'pusht', not 'fold'" in err
     assert not (tmp_path / "o").exists()
 
@@ -170,7 +161,7 @@ def test_pack_copies_the_newest_ema_checkpoint_with_its_card(tiny_run, tmp_path,
     assert ev["n"] == 1 and ev["seeds"] == [TEST_SEEDS.start] * 2 and ev["mean"] == summarize(episodes)["mean"]
     assert pretrained.load("pusht/dp_tiny", root=r).config.pred_horizon == 8
     # the same name again needs --overwrite; an older checkpoint has no evaluation of its own
-    err = _error(capsys, ["pretrained", "pack", "--run", str(tiny_run), "--name", "pusht/dp_tiny", "--root", str(r)])
+    err = cli_error(capsys, ["pretrained", "pack", "--run", str(tiny_run), "--name", "pusht/dp_tiny", "--root", str(r)])
     assert "already holds a pretrained policy 'pusht/dp_tiny'" in err and "--overwrite" in err
     main(["pretrained", "pack", "--run", str(tiny_run), "--name", "pusht/dp_tiny", "--root", str(r), "--checkpoint", "1",
           "--overwrite"])
@@ -181,7 +172,7 @@ def test_pack_copies_the_newest_ema_checkpoint_with_its_card(tiny_run, tmp_path,
     main(["pretrained", "list", "--root", str(r)])
     out = capsys.readouterr().out
     assert out.startswith("pusht/dp_tiny: ") and "step 1 of" in out and "not evaluated" in out
-    err = _error(capsys, ["pretrained", "pack", "--run", str(tmp_path), "--name", "pusht/x", "--root", str(r)])
+    err = cli_error(capsys, ["pretrained", "pack", "--run", str(tmp_path), "--name", "pusht/x", "--root", str(r)])
     assert "is not a training run (no run.json)" in err
     # an evaluation of other weights under the checkpoint's name (replaced since) is not the card's
     record_file = tiny_run / "eval" / "original.json"
@@ -191,7 +182,7 @@ def test_pack_copies_the_newest_ema_checkpoint_with_its_card(tiny_run, tmp_path,
     main(["pretrained", "pack", "--run", str(tiny_run), "--name", "pusht/dp_tiny", "--root", str(r), "--overwrite"])
     card = json.loads((d / "card.json").read_text())
     assert card["source"]["checkpoint"] == "step_0000002" and card["evaluation"] == {}
-    err = _error(capsys, ["pretrained", "pack", "--run", str(tiny_run), "--name", "pusht/x", "--root", str(r), "--checkpoint", "7"])
+    err = cli_error(capsys, ["pretrained", "pack", "--run", str(tiny_run), "--name", "pusht/x", "--root", str(r), "--checkpoint", "7"])
     assert "has no checkpoint '7'; it has step_0000001, step_0000002" in err
 
 
@@ -240,13 +231,13 @@ def test_eval_of_a_pretrained_policy_writes_results_in_the_experiments_schema(ro
 def test_eval_of_a_policy_directory_on_the_validation_seeds(tiny_policy, task, tmp_path, capsys):
     policy_dir = tiny_policy.save_pretrained(tmp_path / "my_policy")
     out = tmp_path / "eval"
-    err = _error(capsys, ["eval", "--policy", str(policy_dir), "--out", str(out), *EVAL_FAST])
+    err = cli_error(capsys, ["eval", "--policy", str(policy_dir), "--out", str(out), *EVAL_FAST])
     assert "give --task" in err
-    err = _error(capsys, ["eval", "--policy", str(policy_dir), "--task", "pusht", *EVAL_FAST])
+    err = cli_error(capsys, ["eval", "--policy", str(policy_dir), "--task", "pusht", *EVAL_FAST])
     assert "needs --out DIR" in err
-    err = _error(capsys, ["eval", "--policy", str(policy_dir), "--task", "pusht", "--out", str(out), "--checkpoints", "2"])
+    err = cli_error(capsys, ["eval", "--policy", str(policy_dir), "--task", "pusht", "--out", str(out), "--checkpoints", "2"])
     assert "--checkpoints and --step choose checkpoints of a --run" in err
-    err = _error(capsys, ["eval", "--policy", str(policy_dir), "--task", "fold", "--out", str(out), *EVAL_FAST])
+    err = cli_error(capsys, ["eval", "--policy", str(policy_dir), "--task", "fold", "--out", str(out), *EVAL_FAST])
     assert "trained for another task" in err
     main(["eval", "--policy", str(policy_dir), "--task", "pusht", "--setups", "original", "--episodes", "2",
           "--seed-start", "validation", "--out", str(out), *EVAL_FAST])
@@ -254,7 +245,7 @@ def test_eval_of_a_policy_directory_on_the_validation_seeds(tiny_policy, task, t
     assert record["seeds"] == [VALIDATION_SEEDS.start, VALIDATION_SEEDS.start + 1]
     assert list(json.loads((out / "results.json").read_text())) == ["equibot"]  # the policy type labels it
     other = _tiny(task, seed=1).save_pretrained(tmp_path / "other")
-    err = _error(capsys, ["eval", "--policy", str(other), "--task", "pusht", "--setups", "original", "--episodes", "2",
+    err = cli_error(capsys, ["eval", "--policy", str(other), "--task", "pusht", "--setups", "original", "--episodes", "2",
                           "--out", str(out), *EVAL_FAST])
     assert "already holds the evaluation of another policy" in err
 

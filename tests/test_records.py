@@ -5,6 +5,7 @@ import json
 
 import pytest
 
+from cli_errors import cli_error
 from equibot.cli import main
 from equibot.evaluation.protocol import aggregate
 from equibot.evaluation.records import aggregate_records, read_records, records_from_runs, write_records
@@ -76,6 +77,4 @@ def test_bad_records_are_named(tmp_path, capsys):
     twice = [{"cell": ["dp", "original"], "run": "dp_s0", "seed": 1, "score": 0.5, "success": False}] * 2
     with pytest.raises(ValueError, match="appears twice"):
         aggregate_records(twice)
-    with pytest.raises(SystemExit):
-        main(["report", "--out", str(tmp_path / "o")])
-    assert "exactly one" in capsys.readouterr().err
+    assert "exactly one" in cli_error(capsys, ["report", "--out", str(tmp_path / "o")])
