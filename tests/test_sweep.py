@@ -233,7 +233,7 @@ def _load_driver(name: str):
 
     sys.path.insert(0, str(EXPERIMENTS))
     try:
-        spec = importlib.util.spec_from_file_location(f"driver_{name}", EXPERIMENTS / f"{name}.py")
+        spec = importlib.util.spec_from_file_location(f"driver_{name.replace('/', '_')}", EXPERIMENTS / f"{name}.py")
         mod = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(mod)
     finally:
@@ -243,7 +243,7 @@ def _load_driver(name: str):
 
 def _args(**kw):
     base = dict(jobs=2, cpus_per_job=1, gpus_per_job=0, address=None, batch_size=None, lr=None, compile=[],
-                state_every=None, episodes=3, checkpoints=1)
+                state_every=None, episodes=3, checkpoints=1, first_seed_only=[])
     return SimpleNamespace(**{**base, **kw})
 
 
@@ -269,6 +269,28 @@ def test_run_ood_graph_keeps_the_work_folder_layout(tmp_path):
     assert by["eval_dp_s0"].after == ["train_dp_s0"] and by["train_dp_s0"].after == ["demos"]
     assert by["train_dp_s0"].log == tmp_path / "logs" / "train_dp_s0.log"
     assert not by["train_dp_s0"].done() and not by["eval_dp_s0"].done() and not by["demos"].done()
+
+
+def test_run_ood_first_seed_only_methods_get_one_run(tmp_path):
+    ood = _load_driver("run_ood")
+    args = _args(task="pusht", methods=["dp", "equivact"], seeds=[0, 1, 2], demos=5, steps=10, setups=["original"],
+                 eval_workers=1, first_seed_only=["equivact"])
+    _, runs = ood.sweep_jobs(args, tmp_path)
+    assert sorted(runs) == [("dp", 0), ("dp", 1), ("dp", 2), ("equivact", 0)]
+
+
+def test_human_demos_graph_runs_each_training_after_its_data(tmp_path):
+    hd = _load_driver("human_demos/run")
+    args = SimpleNamespace(demos=3, steps=10, lr=1e-3, seed=0, episodes=2, setups=["original", "RSP"], workers=1,
+                           compile=True, cpus_per_job=2)
+    jobs, runs = hd.sweep_jobs(args, tmp_path)
+    by = {j.name: j for j in jobs}
+    assert [j.name for j in jobs] == ["synthesize", "process", "scripted_demos", "train_equibot_human", "eval_equibot_human",
+                                      "train_equibot_scripted", "eval_equibot_scripted", "train_dp_human", "eval_dp_human"]
+    assert by["train_equibot_human"].after == ["process"] and by["train_equibot_scripted"].after == ["scripted_demos"]
+    assert by["train_equibot_human"].cpus == 2 and "--compile" in by["train_equibot_human"].cmd()
+    assert "--compile" not in by["train_dp_human"].cmd() and runs["dp_human"] == tmp_path / "dp_human_s0"
+    assert not any(j.done() for j in jobs)
 
 
 def test_data_efficiency_graph_keeps_the_work_folder_layout(tmp_path):
