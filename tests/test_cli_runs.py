@@ -241,3 +241,20 @@ def test_a_run_recorded_before_a_config_field_existed_resumes_with_the_value_its
     assert "constant_scale" not in resumed  # still the legacy value ('unit'), left out as before
     saved = json.loads(sorted((run / "checkpoints").glob("step_*"))[-1].joinpath("config.json").read_text())
     assert saved["config"].get("constant_scale", "unit") == "unit"
+
+
+def test_set_overrides_the_policy_config_and_resume_keeps_it(demos, tmp_path, capsys):
+    run = tmp_path / "small"
+    base = ["train", "--task", "pusht", "--method", "dp", "--data", str(demos), "--run", str(run), "--batch-size", "4"]
+    main(base + ["--steps", "2", "--set", "down_dims=[8, 16]", "--set", "num_inference_steps=4"])
+    meta = json.loads((run / "run.json").read_text())
+    assert meta["policy_config"]["down_dims"] == [8, 16] and meta["policy_config"]["num_inference_steps"] == 4
+    assert meta["policy_overrides"] == {"down_dims": [8, 16], "num_inference_steps": 4}
+    main(base + ["--steps", "3", "--resume"])  # no --set: the run's overrides
+    saved = json.loads(sorted((run / "checkpoints").glob("step_*"))[-1].joinpath("config.json").read_text())
+    assert saved["config"]["down_dims"] == [8, 16]
+    assert "was trained with policy overrides" in cli_error(capsys, base + ["--steps", "4", "--resume", "--set", "down_dims=[8, 32]"])
+    assert "has no field 'widths'" in cli_error(capsys, base + ["--run", str(tmp_path / "x"), "--set", "widths=[8]"])
+    assert "layouts come from the task" in cli_error(capsys, base + ["--run", str(tmp_path / "x"), "--set", "state_layout=[]"])
+    assert "FIELD=VALUE" in cli_error(capsys, base + ["--run", str(tmp_path / "x"), "--set", "num_points"])
+    assert not (tmp_path / "x").exists()

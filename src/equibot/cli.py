@@ -171,6 +171,13 @@ def train_run(task_name: str, method_name: str, data: Path, run_dir: Path, seed:
     seed = 0 if seed is None else seed
     policy_overrides = dict(policy_overrides or {})
     if plan is not None:
+        saved = {k: tuple(v) if isinstance(v, list) else v for k, v in (plan.run.get("policy_overrides") or {}).items()}
+        if policy_overrides and policy_overrides != saved:
+            raise ValueError(f"{run_dir} was trained with policy overrides {saved or 'none'}; --resume keeps them (leave "
+                             f"--set out, or start a new run)")
+        policy_overrides = saved
+    user_overrides = dict(policy_overrides)
+    if plan is not None:
         # A run recorded before a config field existed ran with the value its absence means (the
         # config class's LEGACY): resume it with that value, not with a newer default.
         from .policies import POLICY_TYPES
@@ -185,6 +192,8 @@ def train_run(task_name: str, method_name: str, data: Path, run_dir: Path, seed:
     cfg = policy.config
     meta = {"task": task_name, "method": method_name, "data": str(data), "num_demos": num_demos, "seed": seed,
             "augmentation": None, "policy_config": cfg.to_dict()}
+    if user_overrides:
+        meta["policy_overrides"] = user_overrides
     if plan is not None:
         check_resume(run_dir, json.loads(json.dumps(meta, default=list)))
     store = EpisodeStore.open(data)
@@ -232,13 +241,43 @@ def train_run(task_name: str, method_name: str, data: Path, run_dir: Path, seed:
     return out
 
 
+def parse_config_overrides(items: list[str], method_name: str) -> dict:
+    """``["num_points=512", "down_dims=[64,128]"]`` -> ``{"num_points": 512, "down_dims": (64, 128)}`` (values as
+    JSON, else as strings; lists become tuples), checked against the fields of the method's config class."""
+    import dataclasses
+
+    from .policies import POLICY_TYPES
+    from .tasks import get_method
+
+    config_class = POLICY_TYPES[get_method(method_name).policy].config_class
+    fields = {f.name for f in dataclasses.fields(config_class)}
+    out: dict = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ValueError(f"--set {item!r}: write FIELD=VALUE, e.g. --set num_points=512")
+        if key in ("state_layout", "action_layout"):
+            raise ValueError(f"--set {key}: the layouts come from the task; a new robot needs a new task (docs/tasks.md)")
+        if key not in fields:
+            raise ValueError(f"--set {key}: {config_class.__name__} has no field {key!r}; its fields: "
+                             f"{', '.join(sorted(fields - {'state_layout', 'action_layout'}))}")
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError:
+            value = text
+        out[key] = tuple(value) if isinstance(value, list) else value
+    return out
+
+
 def cmd_train(a: argparse.Namespace) -> None:
     from .runtime import retain_freed_memory
 
     retain_freed_memory()  # reuse freed activations instead of page-faulting fresh memory every step
     _set_threads(a.threads)
+    overrides = parse_config_overrides(a.config_overrides, a.method)
     out = train_run(a.task, a.method, Path(a.data), Path(a.run), a.seed, a.steps, a.num_demos, a.batch_size, a.resume, a.lr,
-                    compile=a.compile, state_every=a.state_every, overwrite=a.overwrite)
+                    policy_overrides=overrides or None, compile=a.compile, state_every=a.state_every, overwrite=a.overwrite)
     if out["finished"]:
         print(f"{a.run}: already finished (trained to step {out['step']}); nothing to do. To train it further, add "
               f"--steps N with N > {out['step']} to this command: it continues from step {out['step']} with the "
@@ -786,6 +825,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--compile", action="store_true",
                    help="torch.compile the networks: faster steps on long runs (about 10-25 %% on CPU), after "
                         "minutes of compilation (needs a C++ compiler on CPU)")
+    t.add_argument("--set", dest="config_overrides", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override a field of the method's policy config, the value as JSON (repeat: --set num_points=512 "
+                        "--set 'down_dims=[64, 128, 256]'); recorded in run.json and kept by --resume")
     t.set_defaults(func=cmd_train)
 
     e = sub.add_parser("eval", help="evaluate runs, or one policy, on OOD setups (fixed seeds, parallel episodes)",
