@@ -170,16 +170,7 @@ def draw_by_method(record: dict, path: Path) -> None:
         k = max(len(v) for v in by_step.values())
         line, = ax.plot(steps, mu, marker="o", label=f"{method} · {setup} ({k} seeds)")
         ax.fill_between(steps, [a - b for a, b in zip(mu, sd)], [a + b for a, b in zip(mu, sd)], color=line.get_color(), alpha=0.2)
-    ax.set_xlabel("training step")
-    ax.set_ylabel("mean score (± std over training seeds)")
-    ax.set_ylim(0, 1)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    tmp = path.with_name(path.name + ".tmp.png")
-    fig.savefig(tmp, dpi=120)
-    os.replace(tmp, path)
-    plt.close(fig)
+    _save(fig, ax, "mean score (± std over training seeds)", path)
 
 
 def draw(record: dict, path: Path) -> None:
@@ -199,8 +190,15 @@ def draw(record: dict, path: Path) -> None:
         means = [c["mean"] for c in cells]
         sems = [c["std"] / math.sqrt(c["episodes_n"]) for c in cells]
         ax.errorbar(steps, means, yerr=sems, marker="o", capsize=3, label=f"{Path(run).name} · {setup}")
+    _save(fig, ax, "mean score (± s.e.)", path)
+
+
+def _save(fig, ax, ylabel: str, path: Path) -> None:
+    """Label a score-against-step figure and write it to ``path`` atomically."""
+    import matplotlib.pyplot as plt
+
     ax.set_xlabel("training step")
-    ax.set_ylabel("mean score (± s.e.)")
+    ax.set_ylabel(ylabel)
     ax.set_ylim(0, 1)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)

@@ -77,26 +77,36 @@ def _check(results: dict) -> None:
                 raise ValueError(f"results[{m!r}][{s!r}] lacks {missing}; build cells with equibot.evaluation.stats.summarize")
 
 
+def _table(results: dict, methods: list[str], setups: list[str], cell_text) -> list[str]:
+    """Markdown rows: a header of setups, then one row per method with ``cell_text(cell)`` ("—" where absent)."""
+    lines = ["| Method | " + " | ".join(setup_display_name(s) for s in setups) + " |", "|---|" + "---|" * len(setups)]
+    for m in methods:
+        cells = ["—" if results[m].get(s) is None else cell_text(results[m][s]) for s in setups]
+        lines.append(f"| {method_display_name(m)} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _episodes_text(c: dict, show_n: bool) -> str:
+    """A cell over episodes: "mean ± std (success %)" and, if ``show_n``, its n."""
+    text = f"{c['mean']:.3f} ± {c['std']:.3f} ({100 * c['success_rate']:.0f} %)"
+    return text + f" n={int(c['n'])}" if show_n else text
+
+
+def _seeds_text(c: dict) -> str:
+    """A cell over training seeds: "seed mean ± seed std [each seed's mean]"."""
+    if "train_seeds" not in c:
+        return "—"
+    per = ", ".join(f"{v['mean']:.3f}" for v in c["train_seeds"].values())
+    return f"{c['seed_mean']:.3f} ± {c['seed_std']:.3f} [{per}]"
+
+
 def _markdown(results: dict, methods: list[str], setups: list[str], title: str, task_key: str | None) -> str:
     ns = {int(cell["n"]) for row in results.values() for cell in row.values()}
     uniform_n = len(ns) == 1
     lines = [f"# {title}", ""]
     if task_key:
         lines += [f"Task: `{task_key}`", ""]
-    lines.append("| Method | " + " | ".join(setup_display_name(s) for s in setups) + " |")
-    lines.append("|---|" + "---|" * len(setups))
-    for m in methods:
-        cells = []
-        for s in setups:
-            c = results[m].get(s)
-            if c is None:
-                cells.append("—")
-                continue
-            text = f"{c['mean']:.3f} ± {c['std']:.3f} ({100 * c['success_rate']:.0f} %)"
-            if not uniform_n:
-                text += f" n={int(c['n'])}"
-            cells.append(text)
-        lines.append(f"| {method_display_name(m)} | " + " | ".join(cells) + " |")
+    lines += _table(results, methods, setups, lambda c: _episodes_text(c, show_n=not uniform_n))
     lines.append("")
     n_text = f"n = {ns.pop()} episodes per cell" if uniform_n else "n = episodes per cell as shown"
     lines.append(
@@ -107,18 +117,7 @@ def _markdown(results: dict, methods: list[str], setups: list[str], title: str, 
     multi = [m for m in methods if any(len(c.get("train_seeds", {})) > 1 for c in results[m].values())]
     if multi:
         lines += ["Across training seeds: mean ± std of the per-seed mean scores (population std), and each seed's mean.", ""]
-        lines.append("| Method | " + " | ".join(setup_display_name(s) for s in setups) + " |")
-        lines.append("|---|" + "---|" * len(setups))
-        for m in multi:
-            cells = []
-            for s in setups:
-                c = results[m].get(s)
-                if c is None or "train_seeds" not in c:
-                    cells.append("—")
-                    continue
-                per = ", ".join(f"{v['mean']:.3f}" for v in c["train_seeds"].values())
-                cells.append(f"{c['seed_mean']:.3f} ± {c['seed_std']:.3f} [{per}]")
-            lines.append(f"| {method_display_name(m)} | " + " | ".join(cells) + " |")
+        lines += _table(results, multi, setups, _seeds_text)
         lines.append("")
     return "\n".join(lines)
 
