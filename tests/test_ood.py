@@ -150,7 +150,8 @@ def test_every_list_of_setups_comes_from_envs_ood():
     assert SETUP_CHOICES == list(OOD_SETUPS)
     parser = build_parser()
     assert parser.parse_args(["eval", "--run", "r"]).setups == list(PAPER_SETUPS)
-    assert parser.parse_args(["report", "--runs", "r", "--out", "o"]).setups == list(PAPER_SETUPS)
+    # report resolves its default when it runs: PAPER_SETUPS for --runs, the records' own setups for --records
+    assert parser.parse_args(["report", "--runs", "r", "--out", "o"]).setups is None
     assert report.SETUP_ORDER == list(PAPER_SETUPS) and report.SETUP_NAMES == SETUP_LABELS
     assert SIMILARITY_SETUPS == tuple(n for n, s in OOD_SETUPS.items() if s.is_similarity)
     for name in task_names():
