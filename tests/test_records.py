@@ -62,6 +62,8 @@ def test_deeper_cells_nest_and_report_writes_their_json(tmp_path, capsys):
     out = json.loads((tmp_path / "o" / "results.json").read_text())
     assert out["pusht"]["dp"]["original"]["latency_1"]["no_rule"]["mean"] == pytest.approx(0.1)
     assert out["pusht"]["dp"]["original"]["latency_0"]["rule"]["train_seeds"]["none"]["n"] == 2
+    assert "deeper cells" in cli_error(capsys, ["report", "--records", str(tmp_path / "r.jsonl"), "--out", str(tmp_path / "o"),
+                                                "--setups", "original"])
 
 
 def test_bad_records_are_named(tmp_path, capsys):

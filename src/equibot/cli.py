@@ -427,6 +427,9 @@ def cmd_report(a: argparse.Namespace) -> None:
             raise ValueError("--save-records exports the records of --runs; with --records they exist already")
         rows = read_records(Path(a.records))
         if a.setups_given:
+            if any(len(r["cell"]) != 2 for r in rows):
+                raise ValueError(f"--setups picks the setups of [method, setup] cells; {a.records} has deeper cells "
+                                 "(e.g. the deployment experiment's): leave --setups out")
             rows = [r for r in rows if r["cell"][-1] in a.setups]
             if not rows:
                 raise ValueError(f"{a.records} holds no records for setups {a.setups}")
