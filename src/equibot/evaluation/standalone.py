@@ -34,9 +34,9 @@ from pathlib import Path
 from typing import Sequence
 
 from ..io import atomic_write_text
-from .records import aggregate_records, write_records
 from ..tasks import TaskSpec
 from .protocol import EVAL_FORMAT, EVAL_VERSION, _read_partial, checkpoint_sha256
+from .records import aggregate_records, write_records
 from .rollout import evaluate
 from .seeds import TEST_SEEDS, episode_seeds
 
