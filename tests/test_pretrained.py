@@ -296,3 +296,8 @@ def test_the_fixture_tool_stores_what_the_check_reads(root, tmp_path, capsys):
     np.savez(fixture, **data)
     with pytest.raises(AssertionError):
         check_stored_prediction("pusht/tiny", root, fixture)
+
+
+def test_the_shipped_policies_are_all_there():
+    """Every shipped policy has its weights in the checkout (a missing one would only skip the check above)."""
+    assert set(pretrained.available(pretrained.SHIPPED_ROOT)) >= {"pusht/dp", "pusht/dp_aug", "pusht/equibot"}
