@@ -290,6 +290,12 @@ def test_the_latency_experiment_script_runs_on_a_tiny_policy(tiny_pusht_policy, 
     from equibot.evaluation.records import aggregate_records, read_records
 
     assert aggregate_records(read_records(tmp_path / "records.jsonl")) == results
+    table = (tmp_path / "results.md").read_text().splitlines()
+    assert table[0].startswith("| task | method | setup | k = 0 | k = 1 |")
+    rsp = next(line for line in table if "| R+S+P |" in line).split(" | ")
+    c1 = results["pusht"]["equibot"]["RSP"]["latency_1"]
+    assert rsp[4] == f"{c1['rule']['mean']:.3f} / {c1['no_rule']['mean']:.3f}"
+    assert rsp[5] == f"{c1['rule']['mean'] - c1['no_rule']['mean']:+.3f}"
     e2e = json.loads((tmp_path / "e2e_latency.json").read_text())["policies"]["pusht:equibot"]
     assert e2e["first_action_ms"]["n"] >= 1 and e2e["computed_ms"]["p50"] > 0
 

@@ -14,7 +14,8 @@ Writes ``--out`` (default experiments/deploy/results.json)::
     {task: {method: {setup: {"latency_<k>": {"rule": {mean, std, success_rate, n, ...},
                                              "no_rule": {mean, std, success_rate, n, ...}}}}}}
 
-and, unless ``--no-e2e``, ``e2e_latency.json`` next to it: the runtime in real time on this CPU
+its table ``results.md`` next to it (``latency_table.py``), and, unless ``--no-e2e``,
+``e2e_latency.json`` next to it: the runtime in real time on this CPU
 with no injected latency, per policy, the time from an observation to the first action of the
 chunk predicted from it (``first_action_ms``), to the chunk's acceptance at a control tick
 (``chunk_ready_ms``) and to the chunk leaving the inference process (``computed_ms``: downsampling,
@@ -41,6 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from equibot.evaluation.records import aggregate_records, read_records, write_records
+from equibot.io import atomic_write_text
 from equibot.evaluation.stats import summarize
 
 
@@ -74,6 +76,15 @@ def write_json(path: Path, data: dict) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(json.dumps(data, indent=2))
     tmp.replace(path)
+
+
+def write_results(out: Path, records: list[dict]) -> None:
+    """``out`` (results.json) and the markdown table beside it (``results.md``), from the records."""
+    from latency_table import markdown
+
+    results = aggregate_records(records)
+    write_json(out, results)
+    atomic_write_text(out.with_suffix(".md"), markdown(results))
 
 
 def run_of(directory: str) -> tuple[str | None, int | None]:
@@ -152,12 +163,12 @@ def main(argv: list[str] | None = None) -> None:
                         records += [{"cell": c, "run": run, "train_seed": train_seed, **e}
                                     for c in cells for e in episodes]
                         write_records(records_path, records)
-                        write_json(out, aggregate_records(records))
+                        write_results(out, records)
                         c = summarize(episodes)
                         print(f"{task_name} {method} {setup} latency {k} {'/'.join(x[-1] for x in cells)}: {c['mean']:.3f} ± "
                               f"{c['std']:.3f} (success {c['success_rate']:.2f}, n={a.episodes})", flush=True)
     if records:
-        write_json(out, aggregate_records(records))
+        write_results(out, records)
     if not a.no_e2e:
         e2e_path = out.with_name("e2e_latency.json")
         e2e = {"cpu": cpu_name(), "cores": os.cpu_count(), "threads": a.threads, "backend": a.backend, "python": sys.version.split()[0],
