@@ -164,6 +164,22 @@ def demonstrations(request):
     return dict(zip(cases, episodes))
 
 
+def test_the_mobile_demonstrators_leave_slack_in_the_horizon():
+    """A policy that moves the demonstrator's way a little more slowly must still be able to finish:
+    at 80 % of the recorded Box Closing demonstrator's pace (plan 94 of 100 steps) no episode
+    succeeded (experiments/mobile/close/diagnostics/README.md)."""
+    from equibot.experts.mobile import MobileExpert
+
+    for cls in ENVS:
+        env = cls(num_points=64)
+        try:
+            for seed in (0, 1):
+                env.reset(seed=seed)
+                assert MobileExpert(env, seed=seed + 1).plan_length <= 0.7 * env.horizon, cls.__name__
+        finally:
+            env.close()
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", [0, 1])
 def test_box_closing_demonstrator_succeeds(seed, demonstrations):

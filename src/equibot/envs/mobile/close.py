@@ -14,7 +14,10 @@ Robots: robot 0 on the -x side facing +x, robot 1 on the +x side facing -x, end-
 12 cm outside the box's side walls, 10 cm above its rim. The gripper is only used closed, as a pusher.
 
 Reward: ``(a1 + a2 + a3) / (3 · 180°)`` with ``a_j`` the flap angles (the paper's formula);
-success at >= 0.9. Camera: from the front (-y), 45° above the horizon, 0.9 m from a point 10 cm
+success at >= 0.9. Episodes last 140 control steps (28 s at 5 Hz). The paper's episodes are 100
+steps, but this demonstrator's plan takes 93–94, which leaves a policy no room to be slower: at
+80 % of its pace the demonstrator itself never succeeds within 100 steps
+(``experiments/mobile/close/diagnostics/README.md``). Camera: from the front (-y), 45° above the horizon, 0.9 m from a point 10 cm
 above the box's centre (the same camera for demonstrations and evaluation).
 """
 
@@ -57,7 +60,7 @@ class BoxClosingEnv(MobileBimanualEnv):
     """Box Closing (see the module docstring); arguments as :class:`MobileBimanualEnv`."""
 
     task_name = "close"
-    default_horizon = 100
+    default_horizon = 140  # see the module docstring
     sim_hz = 240  # rigid pushing is stable at 240 Hz (48 sub-steps per action)
     deformable = False
     camera = CameraSpec(target=(0.0, 0.0, 0.1), azimuth_deg=-90.0, elevation_deg=45.0, distance=0.9)
