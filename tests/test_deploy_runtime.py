@@ -296,6 +296,14 @@ def test_the_latency_experiment_script_runs_on_a_tiny_policy(tiny_pusht_policy, 
     c1 = results["pusht"]["equibot"]["RSP"]["latency_1"]
     assert rsp[4] == f"{c1['rule']['mean']:.3f} / {c1['no_rule']['mean']:.3f}"
     assert rsp[5] == f"{c1['rule']['mean'] - c1['no_rule']['mean']:+.3f}"
+    # and the gain paired episode by episode, with its standard error
+    records = read_records(tmp_path / "records.jsonl")
+    by = {(tuple(r["cell"]), r["seed"]): r["score"] for r in records}
+    d = [by[("pusht", "equibot", "RSP", "latency_1", "rule"), s] - by[("pusht", "equibot", "RSP", "latency_1", "no_rule"), s]
+         for s in (100000, 100001)]
+    paired = [line for line in table[table.index(next(x for x in table if x.startswith("The rule's gain"))):] if "| R+S+P |" in line]
+    mean, se = sum(d) / 2, abs(d[0] - d[1]) / 2
+    assert [c.strip() for c in paired[0].strip("|").split("|")][3] == f"{mean:+.3f} ± {se:.3f}"
     e2e = json.loads((tmp_path / "e2e_latency.json").read_text())["policies"]["pusht:equibot"]
     assert e2e["first_action_ms"]["n"] >= 1 and e2e["computed_ms"]["p50"] > 0
 

@@ -80,11 +80,12 @@ def write_json(path: Path, data: dict) -> None:
 
 def write_results(out: Path, records: list[dict]) -> None:
     """``out`` (results.json) and the markdown table beside it (``results.md``), from the records."""
-    from latency_table import markdown
+    from latency_table import markdown, paired_markdown
 
     results = aggregate_records(records)
     write_json(out, results)
-    atomic_write_text(out.with_suffix(".md"), markdown(results))
+    atomic_write_text(out.with_suffix(".md"), markdown(results) + "\nThe rule's gain, rule − no rule, paired episode by "
+                      "episode (mean ± standard error):\n\n" + paired_markdown(records))
 
 
 def run_of(directory: str) -> tuple[str | None, int | None]:
