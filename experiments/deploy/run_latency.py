@@ -54,8 +54,9 @@ def parse_policy(spec: str) -> tuple[str, str, str]:
         raise SystemExit(f"run_latency.py: error: --policy {spec!r} must be TASK:METHOD=DIR (e.g. pusht:equibot=runs/x/checkpoints/step_10000)")
     from equibot.cli import resolve_policy_dir
 
-    if not Path(directory).exists():
-        raise SystemExit(f"run_latency.py: error: policy directory {directory} does not exist; train one first (see README.md)")
+    if not directory.startswith("pretrained:") and not Path(directory).exists():
+        raise SystemExit(f"run_latency.py: error: policy directory {directory} does not exist; train one first (see README.md), "
+                         "or name a shipped policy (pretrained:pusht/equibot; equibot pretrained lists them)")
     try:
         return task, method, str(resolve_policy_dir(directory))  # a run directory: its latest checkpoint
     except ValueError as e:
@@ -108,7 +109,8 @@ def main(argv: list[str] | None = None) -> None:
     from equibot.tasks import get_task
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--policy", action="append", required=True, metavar="TASK:METHOD=DIR", help="a trained policy (repeat)")
+    p.add_argument("--policy", action="append", required=True, metavar="TASK:METHOD=DIR",
+                   help="a trained policy: a run or checkpoint directory, or pretrained:NAME (repeat)")
     p.add_argument("--setups", nargs="+", default=["original", "RSP"])
     p.add_argument("--latencies", nargs="+", type=int, default=[0, 1, 2, 3], help="injected latencies, control periods")
     p.add_argument("--episodes", type=int, default=20)
