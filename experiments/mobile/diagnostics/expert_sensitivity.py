@@ -20,9 +20,9 @@ policy is scored on them):
   episode (it is ``0.02 · U(0, 1)`` in the recorded demonstrations).
 
 and writes every episode's final score and success, and per condition their summary, as JSON (read
-first: finished episodes are kept).
+first: finished episodes are kept; every invocation's command is appended to ``commands``).
 
-    python experiments/mobile/diagnostics/expert_sensitivity.py --task close --episodes 10 \
+    python experiments/mobile/diagnostics/expert_sensitivity.py --task close --episodes 10 --horizon 100 \
         --conditions speed=1 speed=0.8 speed=0.6 offset=0.01 offset=0.02 noise=0.05 \
                      tempo=0.9 tempo=0.8 tempo=0.7 lift=0.01 lift=0.02 lift=-0.01 \
         --out experiments/mobile/close/diagnostics/expert_sensitivity.json
@@ -129,7 +129,8 @@ def main() -> None:
     from equibot.io import atomic_write_text
 
     record = json.loads(a.out.read_text()) if a.out.exists() else {"episodes": []}
-    record.update(command="python " + " ".join(sys.argv), task=a.task)
+    record["task"] = a.task
+    record.setdefault("commands", []).append("python " + " ".join(sys.argv))
     done = {(e["condition"], e["setup"], e["seed"]) for e in record["episodes"]}
     a.out.parent.mkdir(parents=True, exist_ok=True)
     for condition in a.conditions:
