@@ -17,8 +17,9 @@ Reward: ``(a1 + a2 + a3) / (3 · 180°)`` with ``a_j`` the flap angles (the pape
 success at >= 0.9. Episodes last 140 control steps (28 s at 5 Hz). The paper's episodes are 100
 steps, but this demonstrator's plan takes 93–94, which leaves a policy no room to be slower: at
 80 % of its pace the demonstrator itself never succeeds within 100 steps
-(``experiments/mobile/close/diagnostics/README.md``). Camera: from the front (-y), 45° above the horizon, 0.9 m from a point 10 cm
-above the box's centre (the same camera for demonstrations and evaluation).
+(``experiments/mobile/close/diagnostics/README.md``). Camera: from the front (-y), 45° above the
+horizon, 0.9 m from a point 10 cm above the box's centre (the same camera for demonstrations and
+evaluation).
 """
 
 from __future__ import annotations
