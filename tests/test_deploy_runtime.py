@@ -315,3 +315,24 @@ def test_the_inference_process_runs_the_chosen_backend(tiny_pusht_policy):
     assert _LocalBackend(str(tiny_pusht_policy), {}).policy._inference_backend.name == "eager"
     with pytest.raises(ValueError, match="equibot serve --backend"):
         Runtime(server="tcp://127.0.0.1:1", inference_backend="fewcol")
+
+
+def test_the_latency_table_pairs_the_schedules_episode_by_episode():
+    """latency_table.py: the rule's gain per latency is rule − no rule on the same seed, with its standard
+    error; rows follow the README's order (EquiBot before DP, Original before R+S+P), whatever the records' order."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "latency_table", Path(__file__).resolve().parents[1] / "experiments" / "deploy" / "latency_table.py")
+    table = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(table)
+    scores = {("rule", 100000): 0.9, ("rule", 100001): 0.5, ("no_rule", 100000): 0.6, ("no_rule", 100001): 0.4}
+    records = [{"cell": ["pusht", m, setup, "latency_1", rule], "seed": seed, "score": s}
+               for m in ("dp", "equibot") for setup in ("RSP", "original") for (rule, seed), s in scores.items()]
+    gains = table.paired_gains(records)
+    mean, se, n = gains["pusht", "equibot", "original"][1]
+    assert n == 2 and mean == pytest.approx(0.2) and se == pytest.approx(0.1)  # diffs 0.3 and 0.1
+    rows = [line for line in table.paired_markdown(records).splitlines()[2:]]
+    assert [r.split(" | ")[1:3] for r in rows] == [["EquiBot", "Original"], ["EquiBot", "R+S+P"], ["DP", "Original"], ["DP", "R+S+P"]]
+    assert rows[0].endswith("| +0.200 ± 0.100 |")
