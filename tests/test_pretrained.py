@@ -301,3 +301,25 @@ def test_the_fixture_tool_stores_what_the_check_reads(root, tmp_path, capsys):
 def test_the_shipped_policies_are_all_there():
     """Every shipped policy has its weights in the checkout (a missing one would only skip the check above)."""
     assert set(pretrained.available(pretrained.SHIPPED_ROOT)) >= {"pusht/dp", "pusht/dp_aug", "pusht/equibot"}
+
+
+def test_a_pretrained_policys_records_name_its_training_run_and_merge_with_others(root, tmp_path, capsys):
+    """The records of `eval --policy` carry the card's training run and seed, so they join other
+    records in one `report --records A B` table with the spread across training seeds."""
+    card = {"name": "pusht/tiny", "source": {"run": "tiny_s3"}, "training": {"seed": 3}}
+    (root / "pusht" / "tiny" / "card.json").write_text(json.dumps(card))
+    out = tmp_path / "eval"
+    main(["eval", "--policy", "pretrained:pusht/tiny", "--setups", "original", "--episodes", "2", "--out", str(out), *EVAL_FAST])
+    from equibot.evaluation.records import read_records, write_records
+
+    rows = read_records(out / "records.jsonl")
+    assert {(r["run"], r["train_seed"]) for r in rows} == {("tiny_s3", 3)}
+    other = [{"cell": ["tiny", "original"], "run": "tiny_s4", "train_seed": 4, "seed": TEST_SEEDS.start + i,
+              "score": 0.25, "success": False} for i in range(2)]
+    write_records(tmp_path / "other.jsonl", other)
+    main(["report", "--records", str(out / "records.jsonl"), str(tmp_path / "other.jsonl"), "--out", str(tmp_path / "merged")])
+    cell = json.loads((tmp_path / "merged" / "results.json").read_text())["tiny"]["original"]
+    assert cell["n"] == 4 and set(cell["train_seeds"]) == {"3", "4"}
+    # the same file twice would count its episodes twice: refused, naming the episode
+    assert "appears twice" in cli_error(capsys, ["report", "--records", str(out / "records.jsonl"), str(out / "records.jsonl"),
+                                                 "--out", str(tmp_path / "twice")])

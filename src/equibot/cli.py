@@ -425,14 +425,15 @@ def cmd_report(a: argparse.Namespace) -> None:
     if a.records is not None:
         if a.save_records:
             raise ValueError("--save-records exports the records of --runs; with --records they exist already")
-        rows = read_records(Path(a.records))
+        rows = [row for f in a.records for row in read_records(Path(f))]
+        files = " ".join(a.records)
         if a.setups_given:
             if any(len(r["cell"]) != 2 for r in rows):
-                raise ValueError(f"--setups picks the setups of [method, setup] cells; {a.records} has deeper cells "
+                raise ValueError(f"--setups picks the setups of [method, setup] cells; {files} has deeper cells "
                                  "(e.g. the deployment experiment's): leave --setups out")
             rows = [r for r in rows if r["cell"][-1] in a.setups]
             if not rows:
-                raise ValueError(f"{a.records} holds no records for setups {a.setups}")
+                raise ValueError(f"{files} holds no records for setups {a.setups}")
         results = aggregate_records(rows)
         if all(len(r["cell"]) == 2 for r in rows):
             print(write_results(results, Path(a.out), title=a.title))
@@ -892,9 +893,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("report", help="aggregate evaluated runs into results.json, a markdown table and a bar chart")
     r.add_argument("--runs", nargs="+", default=None, help="run directories (grouped by the method in run.json)")
-    r.add_argument("--records", default=None, metavar="FILE",
+    r.add_argument("--records", nargs="+", default=None, metavar="FILE",
                    help="an experiment's per-episode records (JSON lines, equibot.evaluation.records) instead of runs: "
-                        "recomputes its results.json from the repository alone")
+                        "recomputes its results.json from the repository alone; several files are merged into one "
+                        "table (e.g. training runs' records and `equibot eval --policy`'s records.jsonl)")
     r.add_argument("--save-records", default=None, metavar="FILE", help="with --runs: also write their per-episode records")
     r.add_argument("--out", required=True, help="output directory")
     r.add_argument("--setups", nargs="+", default=None, choices=SETUP_CHOICES,

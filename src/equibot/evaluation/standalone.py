@@ -17,8 +17,10 @@ the results go to ``out_dir``:
   ``score``, ``success``, ``steps``}, ...]) plus ``policy`` (what was evaluated, e.g.
   ``"pretrained:pusht/equibot"``), ``label``, ``policy_sha256`` (of its ``model.safetensors``) and
   ``max_episode_steps``;
-* ``out_dir/records.jsonl``: the same episodes as records of this call's setups
-  (:mod:`equibot.evaluation.records`; ``equibot report --records`` recomputes ``results.json``);
+* ``out_dir/records.jsonl``: the same episodes as records of this call's setups, with the
+  training run and seed the policy comes from where its card or run says (:func:`training_origin`;
+  :mod:`equibot.evaluation.records`; ``equibot report --records`` recomputes ``results.json``, and
+  merges several such files into one table);
 * ``out_dir/videos/<setup>_seed<seed>_score<score>.gif`` for the first ``num_videos`` seeds.
 
 Resumable and interrupt-safe: every finished episode is kept in ``out_dir/.<setup>.partial.json``
@@ -71,6 +73,29 @@ def _existing_records(out_dir: Path) -> dict[str, dict]:
         if isinstance(rec, dict) and rec.get("format") == EVAL_FORMAT:
             found[f.name] = rec
     return found
+
+
+def training_origin(policy_dir: Path) -> dict:
+    """Which training run a saved policy comes from, as record keys: ``{"run", "train_seed"}``.
+
+    Read from the policy's ``card.json`` (a pretrained policy: ``source.run`` and ``training.seed``,
+    :mod:`equibot.pretrained`) or, for a run's checkpoint, from the run's ``run.json`` two folders up
+    (``seed``); empty when neither says, and such records count as training seed ``null``. With it
+    the records of a pretrained policy join those of training runs in one table with the spread
+    across training seeds (:func:`~equibot.evaluation.records.aggregate_records`).
+    """
+    policy_dir = Path(policy_dir)
+    card_path = policy_dir / "card.json"
+    if card_path.is_file():
+        card = json.loads(card_path.read_text())
+        seed = card.get("training", {}).get("seed")
+        run = card.get("source", {}).get("run")
+        return {**({"run": str(run)} if run else {}), **({"train_seed": int(seed)} if seed is not None else {})}
+    run_json = policy_dir.parent.parent / "run.json"  # <run>/checkpoints/step_N
+    if policy_dir.parent.name == "checkpoints" and run_json.is_file():
+        seed = json.loads(run_json.read_text()).get("seed")
+        return {"run": policy_dir.parent.parent.name, **({"train_seed": int(seed)} if seed is not None else {})}
+    return {}
 
 
 def evaluate_policy(
@@ -160,7 +185,8 @@ def evaluate_policy(
         atomic_write_text(out_dir / f"{setup}.json", json.dumps(record, indent=1) + "\n")
         progress_file.unlink(missing_ok=True)
         results[setup] = eps
-    rows = [{"cell": [label, setup], "policy": spec, **ep} for setup, eps in results.items() for ep in eps]
+    origin = training_origin(policy_dir)
+    rows = [{"cell": [label, setup], "policy": spec, **origin, **ep} for setup, eps in results.items() for ep in eps]
     write_records(out_dir / "records.jsonl", rows)
     table = aggregate_records(rows)
     write_results(table, out_dir, title=f"{task.name}: {spec}", task_key=task.name)
