@@ -78,6 +78,14 @@ def test_every_comparison_method_is_registered():
     assert {METHODS[m].policy for m in EXPECTED} == {"dp3", "equibot"}
 
 
+def test_every_method_has_its_paper_name_in_tables():
+    from equibot.evaluation.report import method_display_name
+
+    names = {m: method_display_name(m) for m in METHODS}
+    assert all(names[m] != m for m in METHODS), [m for m in METHODS if names[m] == m]
+    assert len(set(names.values())) == len(names)  # no two methods share a row label
+
+
 @pytest.mark.parametrize("name, clip, which, equivariant", list(_cases()))
 def test_symmetries_of_each_method(sim3, name, clip, which, equivariant):
     policy = _policy(name, **({} if clip is None else {"clip_sample": clip}))

@@ -32,7 +32,15 @@ __all__ = [
     "SETUP_ORDER",
 ]
 
-METHOD_NAMES = {"equibot": "EquiBot", "dp": "DP", "dp_aug": "DP+Aug"}
+#: The paper's names for the methods of ``equibot.tasks.METHODS`` (docs/methods.md defines each).
+METHOD_NAMES = {
+    "equibot": "EquiBot", "dp": "DP", "dp_aug": "DP+Aug",
+    "equivact": "EquivAct", "equivact_diffusion": "EquivAct + diffusion (Ha 1)",
+    "equivact_diffusion_h16": "EquivAct + diffusion (Ho 2, Hp 16, Ha 8)",
+    "dp3": "DP3", "dp3_aug": "DP3+Aug", "equibot_dp3": "DP3 w/ Equivariance",
+    "equibot_no_rot": "EquiBot w/o rotation", "equibot_no_trans": "EquiBot w/o translation",
+    "equibot_no_scale": "EquiBot w/o scale",
+}
 SETUP_NAMES = SETUP_LABELS
 #: Fixed method colours (EquiBot orange-red, DP blue, DP+Aug green), so figures are comparable.
 METHOD_COLORS = {"equibot": "#d6502b", "dp": "#3b75af", "dp_aug": "#519e3e"}
