@@ -81,9 +81,9 @@ def _linear_on_channels(layer: nn.Linear, s: torch.Tensor) -> torch.Tensor:
 
     The input is made row-major first: features that come out of :func:`_channel_matmul`'s
     few-column path are transposed views, and autograd then computes the layer's gradients as
-    products of two transposed operands, which MKL runs up to 20 times slower than the same
-    product row-major (a [8, 2048] x [2048, 1024] input gradient: 17.5 ms against 0.85 ms on an
-    AMD EPYC). The copy is of the layer's input, a few thousand numbers per sample.
+    products of two transposed operands, which MKL runs many times slower than the same product
+    row-major (benchmarks/README.md, "Products of two transposed operands"). The copy is of the
+    layer's input, a few thousand numbers per sample.
     """
     x = s.movedim(1, -1)
     return layer(x if x.is_contiguous() else x.contiguous()).movedim(-1, 1)
