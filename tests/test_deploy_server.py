@@ -285,3 +285,30 @@ def test_equibot_serve_command_serves_a_saved_policy(tmp_path):
         out, err = proc.communicate(timeout=30)
     assert proc.returncode == 0, err
     assert "stopped after 5 requests" in out
+
+
+@pytest.mark.parametrize("stop", ["SIGINT", "SIGTERM"])
+def test_equibot_serve_stops_on_sigint_and_sigterm_even_when_started_in_the_background(tmp_path, stop):
+    """A non-interactive shell starts background jobs with SIGINT ignored (`equibot serve &`);
+    the server must still stop cleanly on Ctrl-C / `kill -INT`, and on SIGTERM (kill, systemd)."""
+    import os
+    import re
+    import signal
+    import subprocess
+    import sys
+
+    cfg = EquiBotConfig.preset("tiny", num_inference_steps=2, noise_scheduler="ddim")
+    torch.manual_seed(0)
+    EquiBotPolicy(cfg).save_pretrained(tmp_path / "policy")
+    proc = subprocess.Popen([sys.executable, "-m", "equibot.cli", "serve", "--policy", str(tmp_path / "policy"), "--port", "0",
+                             "--duration", "60", "--threads", "1"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=dict(os.environ, OMP_NUM_THREADS="1"),
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))  # as `cmd &` does
+    try:
+        line = proc.stdout.readline()
+        assert re.search(r"on tcp://127\.0\.0\.1:\d+", line), line
+    finally:
+        proc.send_signal(getattr(signal, stop))
+        out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, err
+    assert "stopped after 0 requests" in out

@@ -559,6 +559,12 @@ def cmd_serve(a: argparse.Namespace) -> None:
               f"(Ho={cfg.obs_horizon}, Hp={cfg.pred_horizon}, Ha={cfg.action_horizon}, {cfg.num_points} points, "
               f"{cfg.noise_scheduler}-{cfg.num_inference_steps}; token {'required' if token else 'not required'}); Ctrl-C stops",
               flush=True)
+        # Ctrl-C (SIGINT) and SIGTERM (kill, systemd, docker stop) both stop it cleanly, also when it
+        # was started as a background job, which a non-interactive shell starts with SIGINT ignored.
+        def _stop(signum, frame):
+            raise KeyboardInterrupt
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, _stop)
         try:
             server.serve(duration_s=a.duration)
         except KeyboardInterrupt:
