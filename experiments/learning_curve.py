@@ -4,7 +4,9 @@ For each run, each of its EMA checkpoints (``run/checkpoints/step_*``) and each 
 checkpoint plays ``--episodes`` episodes on the fixed evaluation seeds (100000, 100001, ...; the
 same scenes as ``equibot eval``) and the episodes are recorded in ``--out`` (JSON). The file is
 rewritten atomically after every (run, checkpoint, setup), and cells already in it are skipped, so an
-interrupted or extended run (more checkpoints since) continues where it stopped. ``--figure``
+interrupted or extended run (more checkpoints since) continues where it stopped, and runs trained
+later (another seed, another session) can be added to the same file; its ``commands`` list keeps
+every invocation that added cells. ``--figure``
 draws mean score ± standard error against the training step, one line per run and setup.
 
 ``--by-method`` groups the runs by method instead: the mean over training seeds of each seed's
@@ -88,7 +90,10 @@ def main() -> None:
                     "success_rate": s["success_rate"], "episodes": eps,
                 })
                 record["date"] = datetime.now(timezone.utc).strftime("%Y-%m-%d")
-                record["command"] = "python " + " ".join(sys.argv)
+                command = "python " + " ".join(sys.argv)
+                earlier = record.get("commands", [record["command"]] if "command" in record else [])
+                record["commands"] = list(dict.fromkeys([*earlier, command]))
+                record["command"] = command  # the latest
                 atomic_write_text(out, json.dumps(record, indent=1) + "\n")
                 print(f"{run.name} {ckpt.name} {setup}: {s['mean']:.3f} ± {s['std']:.3f}, success {s['success_rate']:.2f}")
 
