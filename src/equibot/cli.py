@@ -897,7 +897,15 @@ def build_parser() -> argparse.ArgumentParser:
     pp.add_argument("--overwrite", action="store_true", help="replace a policy of the same name")
     pt.set_defaults(func=cmd_pretrained)
 
-    r = sub.add_parser("report", help="aggregate evaluated runs into results.json, a markdown table and a bar chart")
+    r = sub.add_parser("report", help="aggregate evaluated runs into results.json, a markdown table and a bar chart",
+                       description="Aggregate evaluations into OUT/results.json ({method: {setup: {mean, std, "
+                                   "success_rate, n, train_seeds, seed_mean, seed_std, ...}}}), OUT/results.md (the "
+                                   "episode table and, for methods with several training seeds, the table across "
+                                   "seeds) and OUT/results.png (the paper's bar chart). Sources: evaluated runs "
+                                   "(--runs, after `equibot eval --run`) or committed per-episode records (--records), "
+                                   "so that an experiment's tables are recomputed from the repository alone.",
+                       epilog="example: equibot report --records experiments/pusht/records.jsonl --out /tmp/pusht "
+                              "(the committed Push T comparison, recomputed)")
     r.add_argument("--runs", nargs="+", default=None, help="run directories (grouped by the method in run.json)")
     r.add_argument("--records", nargs="+", default=None, metavar="FILE",
                    help="an experiment's per-episode records (JSON lines, equibot.evaluation.records) instead of runs: "
