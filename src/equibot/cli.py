@@ -555,17 +555,19 @@ def cmd_serve(a: argparse.Namespace) -> None:
     service = PolicyService(policy, token=token, max_sessions=a.max_sessions)
     with PolicyServer(service, host=a.host, port=a.port, max_request_bytes=a.max_request_mb * 2**20) as server:
         cfg = policy.config
-        print(f"serving {policy.policy_type} from {directory} on {server.address} "
-              f"(Ho={cfg.obs_horizon}, Hp={cfg.pred_horizon}, Ha={cfg.action_horizon}, {cfg.num_points} points, "
-              f"{cfg.noise_scheduler}-{cfg.num_inference_steps}; token {'required' if token else 'not required'}); Ctrl-C stops",
-              flush=True)
+
         # Ctrl-C (SIGINT) and SIGTERM (kill, systemd, docker stop) both stop it cleanly, also when it
-        # was started as a background job, which a non-interactive shell starts with SIGINT ignored.
+        # was started as a background job, which a non-interactive shell starts with SIGINT ignored;
+        # installed before the "serving" line, so a caller that signals once it reads it is covered.
         def _stop(signum, frame):
             raise KeyboardInterrupt
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, _stop)
         try:
+            print(f"serving {policy.policy_type} from {directory} on {server.address} "
+                  f"(Ho={cfg.obs_horizon}, Hp={cfg.pred_horizon}, Ha={cfg.action_horizon}, {cfg.num_points} points, "
+                  f"{cfg.noise_scheduler}-{cfg.num_inference_steps}; token {'required' if token else 'not required'}); "
+                  "Ctrl-C stops", flush=True)
             server.serve(duration_s=a.duration)
         except KeyboardInterrupt:
             pass
