@@ -561,8 +561,7 @@ def cmd_serve(a: argparse.Namespace) -> None:
         # installed before the "serving" line, so a caller that signals once it reads it is covered.
         def _stop(signum, frame):
             raise KeyboardInterrupt
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, _stop)
+        previous = {sig: signal.signal(sig, _stop) for sig in (signal.SIGINT, signal.SIGTERM)}
         try:
             print(f"serving {policy.policy_type} from {directory} on {server.address} "
                   f"(Ho={cfg.obs_horizon}, Hp={cfg.pred_horizon}, Ha={cfg.action_horizon}, {cfg.num_points} points, "
@@ -571,6 +570,9 @@ def cmd_serve(a: argparse.Namespace) -> None:
             server.serve(duration_s=a.duration)
         except KeyboardInterrupt:
             pass
+        finally:
+            for sig, handler in previous.items():  # put back, for a caller that runs the command in-process
+                signal.signal(sig, handler)
         print(f"stopped after {server.requests} requests", flush=True)
 
 
