@@ -2,17 +2,20 @@
 # Box Closing pilot (validation seeds only): EquiBot with its joint action scale from the largest action norm
 # (the preset, "max") against the mean norm ("mean", which puts the pushing velocities near 1 in the canonical
 # frame instead of near 0.1). Both runs side by side, one thread each; resumable (rerun the same command).
+# Further arguments go to both trainings (e.g. --set num_points=256, the cheaper cloud).
 #
-#   bash experiments/mobile/close/diagnostics/pilot_action_scale.sh WORK     # WORK: a folder for demos and runs
+#   bash experiments/mobile/close/diagnostics/pilot_action_scale.sh WORK [TRAIN_OPTION ...]   # WORK: demos and runs
 set -euo pipefail
-W=${1:?usage: pilot_action_scale.sh WORK_FOLDER}
+W=${1:?usage: pilot_action_scale.sh WORK_FOLDER [TRAIN_OPTION ...]}
+shift
+EXTRA=("$@")
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 mkdir -p "$W"
 equibot demos --task close --num 30 --workers 2 --out "$W/close_demos.zarr"
 pilot() {
   local v=$1 run=$W/equibot_$1
   equibot train --task close --method equibot --data "$W/close_demos.zarr" --run "$run" --seed 0 --steps 2500 \
-    --lr 1e-3 --state-every 500 --compile --set action_scale_stat="$v" --resume > "$W/train_$v.log" 2>&1
+    --lr 1e-3 --state-every 500 --compile --set action_scale_stat="$v" "${EXTRA[@]}" --resume > "$W/train_$v.log" 2>&1
   [ -f "$run/eval/original.json" ] || equibot eval --run "$run" --setups original --episodes 10 \
     --seed-start validation --checkpoints 1 --workers 1 --videos 1 > "$W/eval_$v.log" 2>&1
   python experiments/mobile/diagnostics/action_magnitude.py --store "$W/close_demos.zarr" \
