@@ -2,6 +2,9 @@
 # Box Closing pilot (validation seeds only): EquiBot with its joint action scale from the largest action norm
 # (the preset, "max") against the mean norm ("mean", which puts the pushing velocities near 1 in the canonical
 # frame instead of near 0.1). Both runs side by side, one thread each; resumable (rerun the same command).
+# Both clip the denoiser's predicted clean sample at the data's largest action: the preset's unit ball
+# under "max", a ball of radius (largest norm / mean norm) under "mean" (clipping that run at 1 would cap
+# most of its moving frames and slow it down, the very defect under test).
 # Further arguments go to both trainings (e.g. --set num_points=256, the cheaper cloud).
 #
 #   bash experiments/mobile/close/diagnostics/pilot_action_scale.sh WORK [TRAIN_OPTION ...]   # WORK: demos and runs
@@ -12,10 +15,26 @@ EXTRA=("$@")
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 mkdir -p "$W"
 equibot demos --task close --num 30 --workers 2 --out "$W/close_demos.zarr"
+# the mean run's clip radius: largest over mean action norm in the canonical frame (= ratio of the two
+# runs' target_norm, equibot.data.normalize.fit_equibot)
+RATIO=$(python - "$W/close_demos.zarr" <<'PY'
+import sys
+from equibot.data.normalize import fit_equibot
+from equibot.data.store import EpisodeStore
+with EpisodeStore.open(sys.argv[1]) as s:
+    d = s.load(["pc", "state", "action"])
+    fit = {v: fit_equibot(d["pc"], d["state"], d["action"], s.state_layout, s.action_layout, v)["target_norm"]
+           for v in ("max", "mean")}
+print(f"{fit['mean'] / fit['max']:.4f}")
+PY
+)
+echo "mean run: clip_sample_range=$RATIO" | tee "$W/clip_range_mean.txt"
 pilot() {
   local v=$1 run=$W/equibot_$1
+  local clip=1.0
+  [ "$v" = mean ] && clip=$RATIO
   equibot train --task close --method equibot --data "$W/close_demos.zarr" --run "$run" --seed 0 --steps 2500 \
-    --lr 1e-3 --state-every 500 --compile --set action_scale_stat="$v" "${EXTRA[@]}" --resume > "$W/train_$v.log" 2>&1
+    --lr 1e-3 --state-every 500 --compile --set action_scale_stat="$v" --set clip_sample_range="$clip" "${EXTRA[@]}" --resume > "$W/train_$v.log" 2>&1
   [ -f "$run/eval/original.json" ] || equibot eval --run "$run" --setups original --episodes 10 \
     --seed-start validation --checkpoints 1 --workers 1 --videos 1 > "$W/eval_$v.log" 2>&1
   python experiments/mobile/diagnostics/action_magnitude.py --store "$W/close_demos.zarr" \
