@@ -30,8 +30,8 @@ def cpu_description() -> str:
     return f"{name} ({', '.join(extensions)})" if extensions else name
 
 
-def median_time(fn, repeats: int, warmup: int = 0) -> float:
-    """Median wall time in seconds of ``repeats`` calls of ``fn`` after ``warmup`` untimed ones."""
+def run_times(fn, repeats: int, warmup: int = 0) -> list[float]:
+    """Wall times in seconds of ``repeats`` calls of ``fn`` after ``warmup`` untimed ones."""
     for _ in range(warmup):
         fn()
     times = []
@@ -39,7 +39,26 @@ def median_time(fn, repeats: int, warmup: int = 0) -> float:
         t0 = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+    return times
+
+
+def median_time(fn, repeats: int, warmup: int = 0) -> float:
+    """Median wall time in seconds of ``repeats`` calls of ``fn`` after ``warmup`` untimed ones."""
+    return statistics.median(run_times(fn, repeats, warmup))
+
+
+def spawn_job(script: str, job: dict) -> dict:
+    """Run one measurement ``job`` in a fresh process (``python SCRIPT --job JSON``, its torch and BLAS
+    threads set to ``job["threads"]``) and return the JSON the script prints on its last line."""
+    import json
+    import os
+    import subprocess
+
+    env = dict(os.environ, OMP_NUM_THREADS=str(job["threads"]), MKL_NUM_THREADS=str(job["threads"]))
+    proc = subprocess.run([sys.executable, script, "--job", json.dumps(job)], capture_output=True, text=True, env=env)
+    if proc.returncode:
+        raise RuntimeError(f"benchmark job {job} failed:\n{proc.stderr[-2000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
 def publish_table(table: str, out: str | None, script: str) -> None:

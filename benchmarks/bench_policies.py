@@ -30,12 +30,11 @@ import json
 import os
 import resource
 import statistics
-import subprocess
 import sys
 import time
 from datetime import date
 
-from _common import check_chunk, cpu_description, publish_table
+from _common import check_chunk, cpu_description, publish_table, spawn_job
 
 CONFIGS = {"reference": "reference", "cpu": "cpu"}
 # dtype -> policy.optimize_for_inference back-end (inference kinds only)
@@ -183,11 +182,7 @@ def run_job(job: dict) -> dict:
 
 
 def _spawn(job: dict) -> dict:
-    env = dict(os.environ, OMP_NUM_THREADS=str(job["threads"]), MKL_NUM_THREADS=str(job["threads"]))
-    proc = subprocess.run([sys.executable, __file__, "--job", json.dumps(job)], capture_output=True, text=True, env=env)
-    if proc.returncode:
-        raise RuntimeError(f"benchmark job {job} failed:\n{proc.stderr[-2000:]}")
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+    return spawn_job(__file__, job)
 
 
 def _fmt_time(s: float) -> str:
