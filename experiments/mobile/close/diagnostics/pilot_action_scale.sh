@@ -33,8 +33,10 @@ pilot() {
   local v=$1 run=$W/equibot_$1
   local clip=1.0
   [ "$v" = mean ] && clip=$RATIO
+  local resume=()
+  [ -f "$run/run.json" ] && resume=(--resume)   # continue a started run
   equibot train --task close --method equibot --data "$W/close_demos.zarr" --run "$run" --seed 0 --steps 2500 \
-    --lr 1e-3 --state-every 500 --compile --set action_scale_stat="$v" --set clip_sample_range="$clip" "${EXTRA[@]}" --resume > "$W/train_$v.log" 2>&1
+    --lr 1e-3 --state-every 500 --compile --set action_scale_stat="$v" --set clip_sample_range="$clip" "${EXTRA[@]}" "${resume[@]}" > "$W/train_$v.log" 2>&1
   [ -f "$run/eval/original.json" ] || equibot eval --run "$run" --setups original --episodes 10 \
     --seed-start validation --checkpoints 1 --workers 1 --videos 1 > "$W/eval_$v.log" 2>&1
   python experiments/mobile/diagnostics/action_magnitude.py --store "$W/close_demos.zarr" \
