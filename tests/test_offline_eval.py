@@ -102,3 +102,23 @@ def test_constant_action_policy_is_a_valid_reference(store):
     grip, vel = _expected(store, [1, 2], value)
     assert out["fields"]["grip"]["mean"] == pytest.approx(grip.mean(), rel=1e-5)
     assert out["fields"]["vel"]["mean"] == pytest.approx(vel.mean(), rel=1e-5)
+
+
+def test_executed_actions_positions_name_each_windows_episode_and_steps(store):
+    """The returned (episode, step) of every executed action points at the demonstrated action it was
+    compared with, in a subset of episodes out of order (so store and dataset indices differ)."""
+    from equibot.evaluation.offline import executed_actions
+
+    episodes = [2, 0]
+    pred, target, valid, episode, step = executed_actions(ConstantPolicy([0.0] * 4), store, episodes, num_windows=100,
+                                                           return_positions=True)
+    s = EpisodeStore.open(store, "r")
+    data, lengths = s.load(["action"])["action"], s.episode_lengths
+    s.close()
+    starts = np.r_[0, np.cumsum(lengths)[:-1]]
+    assert len(target) == lengths[episodes].sum() and set(episode) == set(episodes)
+    for w in range(len(target)):
+        assert (step[w] == step[w, 0] + np.arange(3)).all()
+        assert (valid[w] == (step[w] < lengths[episode[w]])).all()
+        for k in np.flatnonzero(valid[w]):
+            np.testing.assert_allclose(target[w, k], data[starts[episode[w]] + step[w, k]])

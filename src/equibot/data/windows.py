@@ -216,6 +216,14 @@ class WindowDataset(Dataset):
         pad = act > last
         return obs, np.minimum(act, last), pad
 
+    def frame_position(self, index: int) -> tuple[int, int]:
+        """Where sample ``index``'s current frame lies: ``(episode, step)``, the store's episode index
+        (one of :attr:`episodes`) and the frame's step within that episode (0 = the first)."""
+        obs, _, _ = self.window_indices(index)  # validates index
+        t = int(obs[-1])
+        episode = int(np.searchsorted(self._ends, t, side="right"))
+        return self.episodes[episode], t - int(self._start[t])
+
     def _subsample(self, pc: np.ndarray) -> np.ndarray:
         """[Ho, N, 3] -> [Ho, num_points, 3], independently per frame."""
         if self.num_points is None:

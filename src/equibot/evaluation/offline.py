@@ -57,7 +57,8 @@ def executed_actions(
     seed: int = 0,
     batch_size: int = 64,
     action_padding: str = "zero",
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    return_positions: bool = False,
+) -> tuple[np.ndarray, ...]:
     """The policy's executed actions next to the demonstrator's, on windows of the store.
 
     Windows are drawn without replacement from all frames of ``episodes`` with ``seed`` (all
@@ -73,7 +74,9 @@ def executed_actions(
 
     Returns:
         ``(predicted, demonstrated, valid)``: [n, Ha, A] float64 each, and [n, Ha] bool, False for
-        steps past an episode's end.
+        steps past an episode's end. With ``return_positions``, also ``episode`` int64 [n] (the
+        store's episode index of each window) and ``step`` int64 [n, Ha] (each executed action's
+        step within its episode; steps past the end continue the count).
     """
     cfg = policy.config
     ds = WindowDataset(data, cfg.obs_horizon, cfg.pred_horizon, num_points=cfg.num_points,
@@ -85,6 +88,7 @@ def executed_actions(
     ha = int(cfg.action_horizon)
     gen = torch.Generator().manual_seed(int(seed))
     preds, targets, valids = [], [], []
+    positions = np.array([ds.frame_position(int(i)) for i in picks], dtype=np.int64).reshape(-1, 2)
     was_training = policy.training
     policy.eval()
     try:  # gradients are off for the whole function (the decorator)
@@ -97,7 +101,10 @@ def executed_actions(
             valids.append(np.stack([~ds.window_indices(int(i))[2][:ha] for i in idx]))
     finally:
         policy.train(was_training)
-    return np.concatenate(preds), np.concatenate(targets), np.concatenate(valids)
+    out = (np.concatenate(preds), np.concatenate(targets), np.concatenate(valids))
+    if return_positions:
+        out += (positions[:, 0], positions[:, 1:] + np.arange(ha))
+    return out
 
 
 def heldout_action_error(
