@@ -122,7 +122,8 @@ def main() -> None:
                     help="sample with this scheduler instead of the checkpoint's, e.g. ddpm:100 (the paper's simulation "
                          "setting) against the task presets' ddim:8")
     ap.add_argument("--by-phase", action="store_true",
-                    help="also split the statistics into the demonstrator's plan and the hold after it (mobile tasks)")
+                    help="also split the statistics, per arm, into the steps where the demonstrator's noise-free plan "
+                         "moves the arm and those where it holds it still (mobile tasks)")
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args()
     overrides = {} if args.clip_sample is None else {"clip_sample": args.clip_sample}
