@@ -225,3 +225,55 @@ def test_experts_read_no_private_attribute_of_an_environment():
             if is_env:
                 offences.append(f"{path.name}:{node.lineno}: .{node.attr}")
     assert offences == []
+
+
+def test_the_mobile_demonstrator_records_its_noise_free_command():
+    """The stored action is the command that steers back to the plan (as the reference records it),
+    the environment is stepped with that command plus the episode's noise: the two recording modes
+    give the same trajectory, and their actions differ by exactly the noise of the expert's RNG."""
+    from equibot.envs.mobile.base import CONTROL_HZ
+    from equibot.experts.mobile import MobileExpert
+
+    seed, horizon = 3, 12
+    command = generate_episode(BoxClosingEnv, seed, num_points=64, horizon=horizon)
+    executed = generate_episode(BoxClosingEnv, seed, num_points=64, horizon=horizon, record="executed")
+    np.testing.assert_array_equal(command["state"], executed["state"])
+    env = BoxClosingEnv(num_points=64, horizon=horizon)
+    try:
+        env.reset(seed=seed)
+        expert = MobileExpert(env, seed=seed + 1)
+        plan = [point for point, _ in expert._plan]
+    finally:
+        env.close()
+    rng = np.random.default_rng(seed + 1)
+    std = 0.02 * rng.uniform()
+    assert std > 0
+    for t in range(horizon):
+        a_cmd, a_exe = command["action"][t].reshape(2, 7), executed["action"][t].reshape(2, 7)
+        eef = command["state"][t].reshape(2, 13)[:, :3].astype(np.float64)
+        np.testing.assert_allclose(a_cmd[:, 1:4], np.clip((plan[t] - eef) * CONTROL_HZ, -1, 1), atol=1e-5)
+        np.testing.assert_allclose(a_exe[:, 1:4] - a_cmd[:, 1:4], rng.normal(0.0, std, size=(2, 3)), atol=1e-5)
+        np.testing.assert_array_equal(a_exe[:, [0, 4, 5, 6]], a_cmd[:, [0, 4, 5, 6]])
+    with pytest.raises(ValueError, match="record"):
+        generate_episode(BoxClosingEnv, seed, num_points=64, horizon=2, record="noisy")
+
+
+def test_demos_will_not_continue_a_store_of_the_earlier_demonstrator(tmp_path):
+    """A Box Closing store written before the demonstrator recorded its noise-free command (no
+    ``demonstrator`` in its generator attributes) is not continued with the new kind of episode."""
+    from equibot.cli import generate_demos
+    from equibot.data.store import EpisodeStore
+    from equibot.tasks import get_task
+
+    task = get_task("close")
+    path = tmp_path / "close.zarr"
+    EpisodeStore.create(path, task.state_layout, task.action_layout, num_points=task.num_points,
+                        generator={"task": "close", "generator": "scripted expert"},
+                        extra_keys={"episode_seed": ((), np.int64)}).close()
+    with pytest.raises(SystemExit, match="another version of the 'close' demonstrator.*new --out"):
+        generate_demos("close", 1, path, workers=1, progress=False)
+    new = tmp_path / "new.zarr"
+    EpisodeStore.create(new, task.state_layout, task.action_layout, num_points=task.num_points,
+                        generator={"task": "close", "demonstrator": task.demonstrator},
+                        extra_keys={"episode_seed": ((), np.int64)}).close()
+    assert generate_demos("close", 0, new, workers=1, progress=False)["episodes"] == 0

@@ -84,6 +84,14 @@ def generate_demos(task_name: str, num: int, out: Path, workers: int = 2, seed_s
     if out.exists():
         # a damaged chunk is reported by name now, not as a codec error mid-append
         store = EpisodeStore.open_to_continue(out, task.state_layout, task.action_layout, "episode_seed", "equibot demos")
+        made_by = store.generator.get("demonstrator")
+        if task.demonstrator is not None and made_by != task.demonstrator:
+            store.close()
+            raise SystemExit(
+                f"{out} was made by another version of the {task_name!r} demonstrator "
+                f"({made_by or 'one that records the executed, noisy action'}; this one: {task.demonstrator}); "
+                "continuing it would mix the two kinds of episodes. Generate into a new --out (the old store "
+                "stays usable for training as it is).")
         done = store.num_episodes
         seeds_done = store.load(["episode_seed"])["episode_seed"] if done else np.zeros(0, dtype=np.int64)
         next_seed = int(seeds_done.max()) + 1 if len(seeds_done) else seed_start
@@ -91,7 +99,8 @@ def generate_demos(task_name: str, num: int, out: Path, workers: int = 2, seed_s
         out.parent.mkdir(parents=True, exist_ok=True)
         store = EpisodeStore.create(
             out, task.state_layout, task.action_layout, num_points=task.num_points,
-            generator={"task": task_name, "generator": "scripted expert", "seed_start": seed_start, "keep": "successful only"},
+            generator={"task": task_name, "generator": "scripted expert", "seed_start": seed_start, "keep": "successful only",
+                       **({"demonstrator": task.demonstrator} if task.demonstrator is not None else {})},
             extra_keys={"episode_seed": ((), np.int64)},
         )
         done, next_seed = 0, seed_start

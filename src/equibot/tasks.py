@@ -46,6 +46,9 @@ class TaskSpec:
         train_overrides: CPU-sized training settings (merged into :class:`TrainConfig`).
         setups: the OOD setups (names in :data:`equibot.envs.ood.OOD_SETUPS`) the task's
             environment can build; evaluation refuses others with the list.
+        demonstrator: what the scripted demonstrator records, when it changed in a way that makes
+            old and new episodes differ (None: never changed). ``equibot demos`` writes it into
+            the store's ``generator`` attributes and will not continue a store that says otherwise.
     """
 
     name: str
@@ -62,6 +65,7 @@ class TaskSpec:
     policy_overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
     train_overrides: dict[str, Any] = field(default_factory=dict)
     setups: tuple[str, ...] = tuple(OOD_SETUPS)
+    demonstrator: str | None = None
 
     def check_setups(self, setups) -> None:
         """Raise a ValueError naming the supported setups if any of ``setups`` is not one of them."""
@@ -276,6 +280,7 @@ def _mobile_task(name: str, module: str, env_class: str) -> TaskSpec:
         score_key="score",  # the reward at the episode's end, as the paper reports
         policy_overrides={"equibot": dict(common, num_points=1024), "dp": dict(common, num_points=1024)},
         train_overrides=dict(batch_size=16, lr=1e-4, warmup_steps=200),
+        demonstrator=importlib.import_module("equibot.experts.mobile").DEMONSTRATOR,
     )
 
 

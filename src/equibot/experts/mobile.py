@@ -7,8 +7,13 @@ plan point per control step; at every step the action is the closed-loop velocit
 plan point, ``(plan - measured EEF) · 5 Hz``, clipped to ±``max_speed`` m/s per coordinate, with
 zero angular velocity and the waypoint's gripper command. Gaussian action noise with standard
 deviation ``noise · U(0, 1)`` m/s (drawn once per episode, as the reference) is added to the linear
-velocity; the recorded action is the executed, noisy one. After the sketch the expert holds still
-until the episode ends. Success filtering is the caller's job (``result["success"]``).
+velocity of the *executed* action. The *recorded* action is the noise-free command
+(:attr:`MobileExpert.last_command`), as in the reference's demonstrations: the data shows states
+perturbed by the noise together with the command that steers back to the plan, and never the noise
+itself, which no policy could predict (``record="executed"`` stores the noisy action instead, as
+this project's demonstrations did before 2026-12-22, :data:`DEMONSTRATOR`). After the sketch the
+expert holds still until the episode ends. Success filtering is the caller's job
+(``result["success"]``).
 """
 
 from __future__ import annotations
@@ -22,7 +27,11 @@ import numpy as np
 from equibot.envs.mobile.base import CONTROL_HZ, MobileBimanualEnv
 from equibot.experts.recording import record_episode
 
-__all__ = ["MobileExpert", "generate_episode"]
+__all__ = ["DEMONSTRATOR", "MobileExpert", "generate_episode"]
+
+#: What the demonstration stores of the mobile tasks hold (written into a store's ``generator``
+#: attributes by ``equibot demos``, which refuses to continue a store made by another version).
+DEMONSTRATOR = "waypoint sketch; records the noise-free command, executes it with noise"
 
 
 class MobileExpert:
@@ -42,6 +51,8 @@ class MobileExpert:
         self.max_speed = float(max_speed)
         self._plan: list[tuple[np.ndarray, np.ndarray]] = []
         self._t = 0
+        #: the noise-free command [14] behind the last :meth:`act` (None before the first call)
+        self.last_command: np.ndarray | None = None
         self._build_plan()
 
     def _build_plan(self) -> None:
@@ -72,10 +83,13 @@ class MobileExpert:
         self._t += 1
         eef = obs["state"].reshape(2, 13)[:, :3].astype(np.float64)
         v = np.clip((point - eef) * CONTROL_HZ, -self.max_speed, self.max_speed)
-        v = v + self.rng.normal(0.0, self.std, size=v.shape) if self.std > 0 else v
-        action = np.zeros((2, 7))
-        action[:, 0] = grip
-        action[:, 1:4] = v
+        command = np.zeros((2, 7))
+        command[:, 0] = grip
+        command[:, 1:4] = v
+        self.last_command = command.reshape(-1)
+        action = command.copy()
+        if self.std > 0:
+            action[:, 1:4] += self.rng.normal(0.0, self.std, size=v.shape)
         return action.reshape(-1)
 
 
@@ -86,8 +100,12 @@ def generate_episode(
     num_points: int = 1024,
     horizon: int | None = None,
     expert_kwargs: dict[str, Any] | None = None,
+    record: str = "command",
 ) -> dict[str, Any]:
     """Roll out the expert for one episode of ``env_cls``.
+
+    ``record``: ``"command"`` stores the expert's noise-free command for each step (the default, as
+    the reference), ``"executed"`` the noisy action the environment was stepped with.
 
     Returns what :func:`~equibot.experts.recording.record_episode` returns: ``pc`` float32
     [T, num_points, 3], ``state`` float32 [T, 26], ``action`` float32 [T, 14] (world frame),
@@ -98,7 +116,10 @@ def generate_episode(
     env = env_cls(scene=scene, num_points=num_points, horizon=horizon)
     try:
         obs, _ = env.reset(seed=seed)
+        if record not in ("command", "executed"):
+            raise ValueError(f"record must be 'command' or 'executed', got {record!r}")
         expert = MobileExpert(env, seed=seed + 1, **(expert_kwargs or {}))
-        return record_episode(env, obs, expert.act, seed, t0)
+        recorded = (lambda executed: expert.last_command) if record == "command" else None
+        return record_episode(env, obs, expert.act, seed, t0, recorded=recorded)
     finally:
         env.close()

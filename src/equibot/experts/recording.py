@@ -8,9 +8,15 @@ from typing import Any, Callable
 import numpy as np
 
 
-def record_episode(env, obs: dict, act: Callable[[dict], np.ndarray], seed: int, t0: float) -> dict[str, Any]:
+def record_episode(env, obs: dict, act: Callable[[dict], np.ndarray], seed: int, t0: float,
+                   recorded: Callable[[np.ndarray], np.ndarray] | None = None) -> dict[str, Any]:
     """Step ``env`` from ``obs`` (its observation after reset) with ``act(obs) -> action`` until the
     episode ends, recording the observation *before* each action.
+
+    ``recorded(action) -> action`` gives the action that is stored for an executed one (default:
+    the executed action itself). A demonstrator that perturbs its execution (exploration noise)
+    records its unperturbed command this way, so the data shows the noisy states together with
+    the command that corrects them, not the noise.
 
     Returns ``pc`` float32 [T, N, 3], ``state`` float32 [T, S], ``action`` float32 [T, A],
     ``success``, ``score`` (and ``max_score`` when the env reports one), ``seed``, ``n_steps`` and
@@ -23,7 +29,7 @@ def record_episode(env, obs: dict, act: Callable[[dict], np.ndarray], seed: int,
         action = act(obs)
         pcs.append(obs["pc"])
         states.append(obs["state"])
-        actions.append(np.asarray(action, dtype=np.float32))
+        actions.append(np.asarray(action if recorded is None else recorded(action), dtype=np.float32))
         obs, _, terminated, truncated, info = env.step(action)
     out = {
         "pc": np.stack(pcs).astype(np.float32),

@@ -44,7 +44,7 @@ pilot() {
   grep -q "\"$CKPT\"" "$run/eval/original.json" 2>/dev/null || equibot eval --run "$run" --setups original --episodes 10 \
     --seed-start validation --checkpoints 1 --workers 1 --videos 1 > "$W/eval_$v.log" 2>&1
   python experiments/mobile/diagnostics/action_magnitude.py --store "$W/close_demos.zarr" \
-    --policy "$run/checkpoints/$CKPT" --out "$W/action_magnitude_$v.json" > "$W/magnitude_$v.log" 2>&1
+    --policy "$run/checkpoints/$CKPT" --by-phase --out "$W/action_magnitude_$v.json" > "$W/magnitude_$v.log" 2>&1
 }
 pilot max & a=$!
 pilot mean & b=$!
