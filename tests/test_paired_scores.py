@@ -13,8 +13,8 @@ from paired_scores import episode_scores, paired  # noqa: E402
 def test_eval_files_keep_the_last_checkpoint_and_differences_pair_by_seed(tmp_path):
     ev = tmp_path / "original.json"
     ev.write_text(json.dumps({"format": "equibot-eval", "checkpoints": ["step_1", "step_2"], "episodes": [
-        {"seed": 5, "score": 0.9, "checkpoint": "step_1"},
-        {"seed": 5, "score": 0.5, "checkpoint": "step_2"}, {"seed": 6, "score": 0.7, "checkpoint": "step_2"}]}))
+        {"seed": 5, "score": 0.5, "checkpoint": "step_2"}, {"seed": 6, "score": 0.7, "checkpoint": "step_2"},
+        {"seed": 5, "score": 0.9, "checkpoint": "step_1"}]}))
     still = tmp_path / "still.json"
     still.write_text(json.dumps({"episodes": [{"condition": "speed=0", "seed": s, "score": 0.3} for s in (6, 5, 7)]}))
     assert episode_scores(ev) == {5: 0.5, 6: 0.7}
