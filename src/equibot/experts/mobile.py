@@ -113,11 +113,11 @@ def generate_episode(
     ``n_steps``, ``seconds``. The env is seeded with ``seed`` and the expert's noise with ``seed + 1``.
     """
     t0 = time.perf_counter()
+    if record not in ("command", "executed"):
+        raise ValueError(f"record must be 'command' or 'executed', got {record!r}")
     env = env_cls(scene=scene, num_points=num_points, horizon=horizon)
     try:
         obs, _ = env.reset(seed=seed)
-        if record not in ("command", "executed"):
-            raise ValueError(f"record must be 'command' or 'executed', got {record!r}")
         expert = MobileExpert(env, seed=seed + 1, **(expert_kwargs or {}))
         recorded = (lambda executed: expert.last_command) if record == "command" else None
         return record_episode(env, obs, expert.act, seed, t0, recorded=recorded)
