@@ -242,7 +242,7 @@ def test_the_mobile_demonstrator_records_its_noise_free_command():
     try:
         env.reset(seed=seed)
         expert = MobileExpert(env, seed=seed + 1)
-        plan = [point for point, _ in expert._plan]
+        plan = expert.plan_points
     finally:
         env.close()
     rng = np.random.default_rng(seed + 1)

@@ -100,7 +100,7 @@ def plan_speeds(store: Path, episodes) -> dict[int, np.ndarray]:
             seed = int(seeds[starts[e]])
             env.reset(seed=seed)
             expert = MobileExpert(env, seed=seed + 1)
-            points = np.stack([env.eef_positions()] + [point for point, _ in expert._plan])  # [L + 1, arms, 3]
+            points = np.concatenate([env.eef_positions()[None], expert.plan_points])  # [L + 1, arms, 3]
             out[int(e)] = np.linalg.norm(np.diff(points, axis=0), axis=-1) * CONTROL_HZ
         return out
     finally:

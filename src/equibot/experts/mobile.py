@@ -72,6 +72,12 @@ class MobileExpert:
         self._plan = plan
 
     @property
+    def plan_points(self) -> np.ndarray:
+        """The noise-free plan: each control step's end-effector target per arm, world frame,
+        float64 [plan_length, 2, 3] (a copy; after the plan the expert holds its last point)."""
+        return np.stack([point for point, _ in self._plan])
+
+    @property
     def plan_length(self) -> int:
         """Control steps the sketch takes (the env's horizon should be at least this)."""
         return len(self._plan)
