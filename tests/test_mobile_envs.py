@@ -277,3 +277,20 @@ def test_demos_will_not_continue_a_store_of_the_earlier_demonstrator(tmp_path):
                         generator={"task": "close", "demonstrator": task.demonstrator},
                         extra_keys={"episode_seed": ((), np.int64)}).close()
     assert generate_demos("close", 0, new, workers=1, progress=False)["episodes"] == 0
+
+
+def test_box_closing_presets_use_the_mean_action_scale_and_a_256_point_cloud():
+    """Box Closing's task settings (the validation pilot's): EquiBot's joint action scale from the mean
+    action norm, clipped at the data's largest action; every method (and the ablations and EquivAct,
+    which take EquiBot's settings) sees 256 points. The other mobile tasks keep the shared settings."""
+    from equibot.tasks import METHODS, build_policy, get_task
+
+    close = get_task("close")
+    small = {"equibot": dict(down_dims=(16, 32)), "equibot_no_scale": dict(down_dims=(16, 32)), "equivact": {}}
+    for name, sizes in small.items():
+        cfg = build_policy(close, METHODS[name], **sizes).config
+        assert (cfg.action_scale_stat, cfg.clip_sample_range_from_data, cfg.num_points) == ("mean", True, 256)
+    for name in ("dp", "dp_aug", "dp3"):
+        assert build_policy(close, METHODS[name], down_dims=(16, 32)).config.num_points == 256
+    fold = build_policy(get_task("fold"), METHODS["equibot"], down_dims=(16, 32)).config
+    assert (fold.action_scale_stat, fold.clip_sample_range_from_data, fold.num_points) == ("max", False, 1024)

@@ -185,3 +185,16 @@ def test_checkpoint_from_before_constant_scale_loads_and_behaves_as_before(tmp_p
     fresh = DiffusionPolicy(DiffusionPolicyConfig.preset("tiny", state_layout=PUSHT_STATE, action_layout=PUSHT_ACTION))
     fresh.set_normalization_from_data(pc, state, action)
     assert fresh.state_normalizer.scale[3] > 50  # the default fit gives the goal the point range
+
+
+def test_max_action_norm_is_the_largest_action_in_units_of_the_scale_statistic():
+    rng = np.random.default_rng(3)
+    pc = rng.normal(size=(50, 16, 3))
+    action = rng.normal(size=(50, ACTION.size))
+    largest_norm = np.linalg.norm(action[:, 1:4], axis=-1)  # lin_vel, the layout's only vector field
+    largest = fit_equibot(pc, np.zeros((50, STATE.size)), action, STATE, ACTION, "max")
+    mean = fit_equibot(pc, np.zeros((50, STATE.size)), action, STATE, ACTION, "mean")
+    assert largest["max_action_norm"] == 1.0
+    # the ratio of the two target norms: the largest action's canonical norm under "mean"
+    assert mean["max_action_norm"] == pytest.approx(mean["target_norm"] / largest["target_norm"])
+    assert mean["max_action_norm"] == pytest.approx(largest_norm.max() / largest_norm.mean())

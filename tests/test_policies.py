@@ -289,3 +289,33 @@ def test_bf16_autocast_training_step(config_cls, policy_cls):
     loss.backward()
     grads = [p.grad for p in policy.parameters() if p.grad is not None]
     assert torch.isfinite(loss) and grads and all(torch.isfinite(g).all() for g in grads)
+
+
+# ------------------------------------------------------------------------- clip radius from data
+def test_clip_radius_from_data_reaches_the_sampler_and_survives_a_checkpoint(tmp_path, monkeypatch):
+    import equibot.policies.base as base
+
+    cfg = EquiBotConfig.preset("tiny", action_scale_stat="mean", clip_sample_range_from_data=True, clip_sample_range=2.0)
+    policy = EquiBotPolicy(cfg).eval()
+    rng = np.random.default_rng(0)
+    action = rng.normal(size=(40, cfg.action_layout.size))
+    policy.set_normalization_from_data(rng.normal(size=(40, 32, 3)), rng.normal(size=(40, cfg.state_layout.size)), action)
+    ratio = policy.max_action_norm
+    assert ratio > 1.5  # largest / mean norm of Gaussian 3-vectors
+    assert policy.clip_limit() == pytest.approx(2.0 * ratio)
+    policy.save_pretrained(tmp_path / "ckpt")
+    loaded = load_policy(tmp_path / "ckpt").eval()
+    assert loaded.clip_limit() == pytest.approx(2.0 * ratio)
+    seen = []
+    original = base.sample_chunk
+    monkeypatch.setattr(base, "sample_chunk", lambda *a, **k: seen.append(a[6]) or original(*a, **k))
+    loaded.predict_action_chunk(_obs(_batch(cfg)), generator=torch.Generator().manual_seed(0))
+    assert seen == [pytest.approx(2.0 * ratio)]
+    # without the option the config's range is the limit, whatever the data
+    plain = EquiBotPolicy(cfg.replace(clip_sample_range_from_data=False))
+    plain.set_normalization_from_data(rng.normal(size=(40, 32, 3)), rng.normal(size=(40, cfg.state_layout.size)), action)
+    assert plain.clip_limit() == 2.0 and "max_action_norm" not in plain.normalization_dict()
+    # statistics that lack the radius are refused, not silently clipped at 1
+    stats = plain.normalization_dict()
+    with pytest.raises(ValueError, match="max_action_norm.*refit"):
+        EquiBotPolicy(cfg).set_normalization(stats)

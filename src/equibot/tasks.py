@@ -246,11 +246,13 @@ def _square() -> TaskSpec:
     return _robomimic_task("square")
 
 
-def _mobile_task(name: str, module: str, env_class: str) -> TaskSpec:
+def _mobile_task(name: str, module: str, env_class: str, equibot: dict[str, Any] | None = None,
+                 dp: dict[str, Any] | None = None) -> TaskSpec:
     """A mobile bimanual PyBullet task (``equibot.envs.mobile``): two arms, 1024-point object cloud.
 
     The environment and the waypoint-following demonstrator (``equibot.experts.mobile``) are
-    independent modules; this registry entry is where they meet.
+    independent modules; this registry entry is where they meet. ``equibot`` / ``dp``: the task's
+    own policy settings beside the shared ones (merged last).
     """
     import importlib
 
@@ -278,7 +280,8 @@ def _mobile_task(name: str, module: str, env_class: str) -> TaskSpec:
         workspace_size=float(mod.WORKSPACE_SIZE),
         action_padding="zero",  # velocities
         score_key="score",  # the reward at the episode's end, as the paper reports
-        policy_overrides={"equibot": dict(common, num_points=1024), "dp": dict(common, num_points=1024)},
+        policy_overrides={"equibot": {**common, "num_points": 1024, **(equibot or {})},
+                          "dp": {**common, "num_points": 1024, **(dp or {})}},
         train_overrides=dict(batch_size=16, lr=1e-4, warmup_steps=200),
         demonstrator=importlib.import_module("equibot.experts.mobile").DEMONSTRATOR,
     )
@@ -286,7 +289,13 @@ def _mobile_task(name: str, module: str, env_class: str) -> TaskSpec:
 
 @register_task("close")
 def _close() -> TaskSpec:
-    return _mobile_task("close", "close", "BoxClosingEnv")
+    # Box Closing's pushes are small beside the box (mean action norm 1/8.6 of the largest): the joint
+    # action scale from the mean norm, with the clip radius at the data's largest action, and a
+    # 256-point cloud learn the task where the largest-norm scale moves timidly (validation pilot,
+    # experiments/mobile/close/diagnostics/README.md, "Four times the steps"). DP takes the same cloud.
+    return _mobile_task("close", "close", "BoxClosingEnv",
+                        equibot=dict(action_scale_stat="mean", clip_sample_range_from_data=True, num_points=256),
+                        dp=dict(num_points=256))
 
 
 @register_task("fold")

@@ -191,8 +191,11 @@ def fit_equibot(
             one constant: the result then also holds ``fixed_scale`` = (mean cloud radius) /
             ``target_norm``, so that training clouds reach the backbone with EquiBot's mean radius.
 
-    Returns a dict with ``target_norm`` (float) and ``state`` / ``action`` :class:`Normalizer`
-    (and ``fixed_scale`` if not ``scaled``).
+    Returns a dict with ``target_norm`` (float), ``max_action_norm`` (float: the canonical norm of
+    the largest training action in a frame of mean cloud radius, i.e. largest norm / the
+    ``action_scale_stat`` norm; 1 under ``"max"``, the clip radius that keeps every demonstrated
+    action reachable) and ``state`` / ``action`` :class:`Normalizer` (and ``fixed_scale`` if not
+    ``scaled``).
     """
     pc = np.asarray(pc, dtype=np.float64)
     if pc.ndim != 3 or pc.shape[-1] != 3 or pc.shape[1] == 0:
@@ -216,9 +219,10 @@ def fit_equibot(
             norms.append(np.linalg.norm(vecs, axis=-1).reshape(-1))
     if norms:
         allnorms = np.concatenate(norms)
-        s_ac = float(allnorms.max() if action_scale_stat == "max" else allnorms.mean())
+        s_max = float(allnorms.max())
+        s_ac = s_max if action_scale_stat == "max" else float(allnorms.mean())
     else:
-        s_ac = 0.0
+        s_max = s_ac = 0.0
     if s_pc <= 0:
         raise ValueError("every training point cloud is a single repeated point (mean radius 0); EquiBot needs spread-out clouds")
     # No scaled actions (or all zero): keep the canonical cloud at unit radius.
@@ -226,6 +230,7 @@ def fit_equibot(
 
     out = {
         "target_norm": target_norm,
+        "max_action_norm": s_max / s_ac if s_ac > 0 else 1.0,
         "state": _fit_layout_normalizer(state, state_layout),
         "action": _fit_layout_normalizer(action, action_layout),
     }

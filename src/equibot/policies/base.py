@@ -170,6 +170,11 @@ class DiffusionPolicyBase(nn.Module):
         return self.compute_loss(batch, noise=noise, timesteps=timesteps)
 
     # ------------------------------------------------------------------ inference
+    def clip_limit(self) -> float:
+        """The limit that ``clip_sample`` clips the predicted clean sample to (the config's
+        ``clip_sample_range``; a policy may derive it from its training data)."""
+        return float(self.config.clip_sample_range)
+
     @torch.no_grad()
     def predict_action_chunk(
         self,
@@ -219,7 +224,7 @@ class DiffusionPolicyBase(nn.Module):
             initial_noise.to(p),
             self.config.action_layout,
             self.config.clip_sample,
-            self.config.clip_sample_range,
+            self.clip_limit(),
             step_noise=None if step_noise is None else step_noise.to(p),
             generator=generator,
         )

@@ -162,6 +162,11 @@ class EquiBotConfig(PolicyConfig):
     Extra attributes:
         encoder_latent_dim: c, channels of the equivariant latent; knn: neighbours in the edge layer.
         action_scale_stat: how the action scale of the joint normalisation is measured ("max" or "mean").
+        clip_sample_range_from_data: False: clip the predicted clean sample at ``clip_sample_range``;
+            True: at ``clip_sample_range`` times the training data's largest canonical action norm
+            (``max_action_norm`` of :func:`equibot.data.normalize.fit_equibot`: 1 under
+            ``action_scale_stat="max"``, largest / mean action norm under ``"mean"``), so that with
+            the mean scale clipping caps no demonstrated action. Stored with the normalisation.
         encoder: the point-cloud backbone inside the SIM(3) canonicalisation: ``"sim3"`` (the paper's
             VN-PointNet with a kNN edge layer, :class:`equibot.nn.sim3_encoder.VecPointNet`) or
             ``"vn_dp3"`` (DP3's per-point MLP made SO(3)-equivariant,
@@ -194,6 +199,7 @@ class EquiBotConfig(PolicyConfig):
     encoder_latent_dim: int = 32
     knn: int = 8
     action_scale_stat: str = "max"
+    clip_sample_range_from_data: bool = False
     encoder: str = "sim3"
     dp3_point_dims: tuple[int, ...] = DP3_POINT_DIMS
     equivariance: tuple[str, ...] = SYMMETRIES
@@ -204,7 +210,8 @@ class EquiBotConfig(PolicyConfig):
         "cpu": dict(_SMALL, noise_scheduler="ddim", num_inference_steps=16),
         "tiny": dict(_TINY, encoder_latent_dim=8, knn=4, dp3_point_dims=(8, 16, 16), n_groups=4),
     }
-    LEGACY: ClassVar[dict[str, Any]] = dict(encoder="sim3", dp3_point_dims=DP3_POINT_DIMS, equivariance=SYMMETRIES, n_groups=8)
+    LEGACY: ClassVar[dict[str, Any]] = dict(encoder="sim3", dp3_point_dims=DP3_POINT_DIMS, equivariance=SYMMETRIES, n_groups=8,
+                                            clip_sample_range_from_data=False)
 
     def __post_init__(self) -> None:
         self.dp3_point_dims = _tuple(self.dp3_point_dims, int)

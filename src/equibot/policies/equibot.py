@@ -134,11 +134,13 @@ class EquiBotPolicy(DiffusionPolicyBase):
     # ------------------------------------------------------------------ normalisation
     def set_normalization(self, stats: dict[str, Any] | None) -> None:
         """Set ``{"target_norm": float, "state": {...}, "action": {...}}`` (and ``"fixed_scale"``
-        without scale equivariance; default 1); None = identity."""
+        without scale equivariance; default 1; and ``"max_action_norm"``, which
+        ``clip_sample_range_from_data`` needs); None = identity."""
         cfg = self.config
         if stats is None:
             self.target_norm = 1.0
             self.fixed_scale = 1.0
+            self.max_action_norm = 1.0
             self.state_normalizer = Normalizer.identity(cfg.state_layout.size)
             self.action_normalizer = Normalizer.identity(cfg.action_layout.size)
             return
@@ -153,11 +155,18 @@ class EquiBotPolicy(DiffusionPolicyBase):
         check_equivariant_normalizer(action, cfg.action_layout, "action")
         target = float(stats["target_norm"])
         fixed = float(stats.get("fixed_scale", 1.0))
-        for name, value in (("target_norm", target), ("fixed_scale", fixed)):
+        if cfg.clip_sample_range_from_data and "max_action_norm" not in stats:
+            raise ValueError(
+                "clip_sample_range_from_data needs the normalisation's max_action_norm, which these statistics lack; "
+                "refit them from the training data (fit_equibot) or set clip_sample_range_from_data=False"
+            )
+        largest = float(stats.get("max_action_norm", 1.0))
+        for name, value in (("target_norm", target), ("fixed_scale", fixed), ("max_action_norm", largest)):
             if not (value > 0 and np.isfinite(value)):
                 raise ValueError(f"{name} must be positive and finite, got {value}")
         self.target_norm, self.state_normalizer, self.action_normalizer = target, state, action
         self.fixed_scale = fixed
+        self.max_action_norm = largest
 
     def normalization_dict(self) -> dict[str, Any]:
         out = {
@@ -167,7 +176,15 @@ class EquiBotPolicy(DiffusionPolicyBase):
         }
         if "scale" not in self.config.equivariance:
             out["fixed_scale"] = self.fixed_scale
+        if self.config.clip_sample_range_from_data:
+            out["max_action_norm"] = self.max_action_norm
         return out
+
+    def clip_limit(self) -> float:
+        """``clip_sample_range``, times the training data's ``max_action_norm`` under
+        ``clip_sample_range_from_data``."""
+        limit = float(self.config.clip_sample_range)
+        return limit * self.max_action_norm if self.config.clip_sample_range_from_data else limit
 
     def set_normalization_from_data(self, pc: np.ndarray, state: np.ndarray, action: np.ndarray) -> None:
         cfg = self.config
