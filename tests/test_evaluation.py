@@ -19,7 +19,7 @@ from equibot.envs.pusht import PushTEnv
 from equibot.evaluation.protocol import aggregate, evaluate_run
 from equibot.evaluation.report import write_data_efficiency_results, write_results, write_task_grid_figure
 from equibot.evaluation.rollout import evaluate
-from equibot.evaluation.stats import summarize, wilson_interval
+from equibot.evaluation.stats import paired_difference, summarize, wilson_interval
 from equibot.tasks import METHODS, build_policy, get_task
 
 HORIZON = 20
@@ -386,3 +386,16 @@ def test_evaluate_run_refuses_setups_the_task_lacks(task, tmp_path):
 def test_evaluate_run_without_checkpoints(task, tmp_path):
     with pytest.raises(FileNotFoundError, match="no checkpoints"):
         evaluate_run(tmp_path, task, ["original"], episodes=1, progress=False)
+
+
+def test_paired_difference_pairs_episodes_by_seed():
+    a = {3: 0.9, 1: 0.5, 2: 0.7, 7: 1.0}  # seed 7 has no partner and is left out
+    b = {1: 0.4, 2: 0.7, 3: 0.5, 9: 0.0}
+    p = paired_difference(a, b)
+    d = np.array([0.1, 0.0, 0.4])  # seeds 1, 2, 3
+    assert p["n"] == 3 and p["per_episode"] == pytest.approx(d)
+    assert p["mean"] == pytest.approx(d.mean()) and p["sem"] == pytest.approx(d.std(ddof=1) / np.sqrt(3))
+    assert (p["higher"], p["lower"]) == (2, 0)
+    assert paired_difference({1: 0.2}, {1: 0.5})["sem"] is None
+    with pytest.raises(ValueError, match="share no episode seed"):
+        paired_difference({1: 0.2}, {2: 0.5})

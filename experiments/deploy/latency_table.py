@@ -17,6 +17,8 @@ import argparse
 import json
 from pathlib import Path
 
+from equibot.evaluation.stats import paired_difference
+
 TASK_NAMES = {"pusht": "Push T", "fold": "Cloth Folding"}
 METHOD_NAMES = {"equibot": "EquiBot", "dp": "DP"}
 SETUP_NAMES = {"original": "Original", "RSP": "R+S+P"}
@@ -75,12 +77,11 @@ def paired_gains(records: list[dict]) -> dict:
         other = by_cell.get((task, method, setup, k, "no_rule"))
         if rule != "rule" or k == 0 or other is None:
             continue
-        d = [scores[s] - other[s] for s in sorted(scores) if s in other]
-        if not d:
+        if not set(scores) & set(other):
             continue
-        mean = sum(d) / len(d)
-        se = (sum((x - mean) ** 2 for x in d) / (len(d) - 1)) ** 0.5 / len(d) ** 0.5 if len(d) > 1 else float("nan")
-        out.setdefault((task, method, setup), {})[k] = (mean, se, len(d))
+        pair = paired_difference(scores, other)
+        se = pair["sem"] if pair["sem"] is not None else float("nan")
+        out.setdefault((task, method, setup), {})[k] = (pair["mean"], se, pair["n"])
     return out
 
 

@@ -25,6 +25,7 @@ from equibot.envs.ood import OOD_SETUPS
 from equibot.evaluation.offline import ConstantActionPolicy
 from equibot.evaluation.protocol import list_checkpoints
 from equibot.evaluation.rollout import evaluate
+from equibot.evaluation.stats import paired_difference
 from equibot.io import atomic_write_text
 from equibot.policies import load_policy
 from equibot.tasks import get_task
@@ -82,11 +83,10 @@ def main() -> None:
                         run.name, {})[setup] = float(np.mean(np.abs(signed)))
                     # the paired mean change and its standard error (same seeds, so the scenes' own
                     # difficulty cancels): is a drop from the original score larger than its noise?
+                    pair = paired_difference({e["seed"]: e["score"] for e in eps}, base)
                     out.setdefault("paired_change_vs_original", {}).setdefault(task_name, {}).setdefault(
-                        run.name, {})[setup] = {
-                        "mean": float(signed.mean()),
-                        "stderr": float(signed.std(ddof=1) / np.sqrt(len(signed))) if len(signed) > 1 else None,
-                        "n": len(signed), "per_episode": [float(v) for v in signed]}
+                        run.name, {})[setup] = {"mean": pair["mean"], "stderr": pair["sem"], "n": pair["n"],
+                                                "per_episode": pair["per_episode"]}
         atomic_write_text(args.out, json.dumps(out, indent=2) + "\n")
     print(json.dumps({k: v for k, v in out.items() if k == "do_nothing"}, indent=1))
 

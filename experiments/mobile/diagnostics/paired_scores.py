@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from equibot.evaluation.stats import paired_difference
 from equibot.io import atomic_write_text
 
 
@@ -47,12 +48,12 @@ def summary(scores: dict[int, float], threshold: float) -> dict:
 
 
 def paired(scores: dict[int, float], base: dict[int, float]) -> dict:
-    seeds = sorted(set(scores) & set(base))
-    if not seeds:
-        raise SystemExit("two inputs share no episode seed; paired differences need the same seeds")
-    d = np.array([scores[s] - base[s] for s in seeds])
-    return {"n": len(d), "mean": float(d.mean()), "sem": float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else None,
-            "higher": int((d > 1e-9).sum()), "lower": int((d < -1e-9).sum())}
+    try:
+        out = paired_difference(scores, base)
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
+    out.pop("per_episode")
+    return out
 
 
 def main() -> None:

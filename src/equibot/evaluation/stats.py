@@ -9,11 +9,11 @@ the normal approximation ``mean ± 1.96 · std / sqrt(n)`` for the mean score.
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from typing import Mapping, Sequence
 
 import numpy as np
 
-__all__ = ["summarize", "wilson_interval", "Z95"]
+__all__ = ["paired_difference", "summarize", "wilson_interval", "Z95"]
 
 #: The two-sided 95 % standard normal quantile, rounded as usual (1.95996...).
 Z95 = 1.96
@@ -70,4 +70,26 @@ def summarize(episodes: Sequence[dict]) -> dict:
         "n": n,
         "success_ci95": [lo, hi],
         "mean_ci95": [mean - half, mean + half],
+    }
+
+
+def paired_difference(scores: Mapping[int, float], base: Mapping[int, float], tie: float = 1e-9) -> dict:
+    """``scores - base`` episode by episode over the episode seeds both have (the same scene, and
+    the same diffusion noise where the evaluation fixes it, so the scenes' own difficulty cancels).
+
+    Returns ``{"n", "mean", "sem", "higher", "lower", "per_episode"}``: the mean difference, its
+    standard error ``std(ddof=1) / sqrt(n)`` (None for n < 2), how many differences exceed ``tie``
+    either way, and the differences in seed order. Raises ValueError if no seed is shared.
+    """
+    seeds = sorted(set(scores) & set(base))
+    if not seeds:
+        raise ValueError("the two sets of episodes share no episode seed; paired differences need the same seeds")
+    d = np.array([float(scores[s]) - float(base[s]) for s in seeds], dtype=np.float64)
+    return {
+        "n": len(d),
+        "mean": float(d.mean()),
+        "sem": float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else None,
+        "higher": int((d > tie).sum()),
+        "lower": int((d < -tie).sum()),
+        "per_episode": [float(v) for v in d],
     }
