@@ -4,8 +4,8 @@
 # the unit ball under "max", a ball of radius largest / mean norm under "mean"). Both trainings side by
 # side, one thread each, then 10 validation episodes each (seeds 200000-200009) and the open-loop action
 # magnitudes by phase; resumable (rerun the same command; a larger STEPS continues finished runs).
-# The generalisation of close/diagnostics/pilot_action_scale.sh (which clips the mean run at a printed
-# constant, the same radius to 5 digits) to any mobile task.
+# MEAN_CLIP=R clips the mean run at the constant R instead (how the Box Closing pilot was run, with the
+# radius printed to 4 decimals: close/diagnostics/pilot_action_scale.sh).
 #
 #   TASK=cover STEPS=10000 DEMOS=30 bash experiments/mobile/diagnostics/pilot_action_scale.sh WORK --set num_points=256
 set -euo pipefail
@@ -21,11 +21,17 @@ mkdir -p "$W"
 equibot demos --task "$TASK" --num "$DEMOS" --workers 2 --out "$W/${TASK}_demos.zarr"
 pilot() {
   local v=$1 run=$W/equibot_$1
+  # "max": the unit ball is the data's largest action; both spelled out, whatever the task's settings
+  local clip=(--set clip_sample_range_from_data=false --set clip_sample_range=1.0)
+  if [ "$v" = mean ]; then
+    if [ -n "${MEAN_CLIP:-}" ]; then clip=(--set clip_sample_range_from_data=false --set clip_sample_range="$MEAN_CLIP")
+    else clip=(--set clip_sample_range_from_data=true --set clip_sample_range=1.0); fi
+  fi
   local resume=()
   [ -f "$run/run.json" ] && resume=(--resume)   # continue a started run
   equibot train --task "$TASK" --method equibot --data "$W/${TASK}_demos.zarr" --run "$run" --seed 0 --steps "$STEPS" \
-    --lr 1e-3 --state-every 500 --compile --set action_scale_stat="$v" --set clip_sample_range_from_data=true \
-    --set clip_sample_range=1.0 "${EXTRA[@]}" "${resume[@]}" > "$W/train_$v.log" 2>&1
+    --lr 1e-3 --state-every 500 --compile --set action_scale_stat="$v" "${clip[@]}" "${EXTRA[@]}" "${resume[@]}" \
+    > "$W/train_$v.log" 2>&1
   grep -q "\"$CKPT\"" "$run/eval/original.json" 2>/dev/null || equibot eval --run "$run" --setups original --episodes 10 \
     --seed-start validation --checkpoints 1 --workers 1 --videos 1 > "$W/eval_$v.log" 2>&1
   python experiments/mobile/diagnostics/action_magnitude.py --store "$W/${TASK}_demos.zarr" \
