@@ -294,3 +294,30 @@ def test_box_closing_presets_use_the_mean_action_scale_and_a_256_point_cloud():
         assert build_policy(close, METHODS[name], down_dims=(16, 32)).config.num_points == 256
     fold = build_policy(get_task("fold"), METHODS["equibot"], down_dims=(16, 32)).config
     assert (fold.action_scale_stat, fold.clip_sample_range_from_data, fold.num_points) == ("max", False, 1024)
+
+
+def test_a_replaced_plan_is_what_the_demonstrator_follows():
+    """``MobileExpert.plan`` is a copy; ``replace_plan`` steers the next step to the new targets and
+    refuses malformed plans (the perturbation diagnostics use it instead of the private plan)."""
+    from equibot.envs.mobile.base import CONTROL_HZ
+    from equibot.experts.mobile import MobileExpert
+
+    env = BoxClosingEnv(num_points=64, horizon=4)
+    try:
+        obs, _ = env.reset(seed=5)
+        expert = MobileExpert(env, seed=6, noise=0.0)
+        plan = expert.plan
+        before = expert.plan_points[0].copy()
+        plan[0][0][:] += 1.0  # editing the copy changes nothing
+        np.testing.assert_array_equal(expert.plan_points[0], before)
+        lifted = [(point + np.array([0.0, 0.0, 0.01]), grip) for point, grip in expert.plan]
+        expert.replace_plan(lifted)
+        eef = obs["state"].reshape(2, 13)[:, :3].astype(np.float64)
+        action = expert.act(obs).reshape(2, 7)
+        np.testing.assert_allclose(action[:, 1:4], np.clip((lifted[0][0] - eef) * CONTROL_HZ, -1, 1), rtol=1e-12)
+        with pytest.raises(ValueError, match="plan step 0"):
+            expert.replace_plan([(np.zeros(3), np.zeros(2))])
+        with pytest.raises(ValueError, match="at least one step"):
+            expert.replace_plan([])
+    finally:
+        env.close()

@@ -89,14 +89,14 @@ def play(task_name: str, setup: str, condition: tuple[str, float], seed: int, ho
         if kind == "noise":
             expert.std = value  # the whole scale, not value · U(0, 1)
         if kind == "tempo":
-            expert._plan = stretch_plan(expert._plan, value)
+            expert.replace_plan(stretch_plan(expert.plan, value))
         if kind == "lift":
-            expert._plan = [(point + np.array([0.0, 0.0, value]), grip) for point, grip in expert._plan]
+            expert.replace_plan([(point + np.array([0.0, 0.0, value]), grip) for point, grip in expert.plan])
         if kind == "offset":
             rng = np.random.default_rng(seed + 2)
             angle = rng.uniform(0, 2 * np.pi, size=2)
             shift = value * np.stack([np.cos(angle), np.sin(angle), np.zeros(2)], axis=1)  # [2 arms, 3]
-            expert._plan = [(point + shift, grip) for point, grip in expert._plan]
+            expert.replace_plan([(point + shift, grip) for point, grip in expert.plan])
         info = {}
         for _ in range(env.horizon):
             action = expert.act(obs).reshape(2, 7)

@@ -78,6 +78,25 @@ class MobileExpert:
         return np.stack([point for point, _ in self._plan])
 
     @property
+    def plan(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The plan the expert follows, one ``(targets [2, 3] world frame, grip [2])`` per control step
+        (a copy; :meth:`replace_plan` changes it)."""
+        return [(point.copy(), grip.copy()) for point, grip in self._plan]
+
+    def replace_plan(self, plan: list[tuple[np.ndarray, np.ndarray]]) -> None:
+        """Follow ``plan`` (as :attr:`plan` gives it) from the next step on: a perturbed demonstrator,
+        for diagnostics that ask how sensitive the task is to the plan's tempo or targets."""
+        checked = []
+        for i, (point, grip) in enumerate(plan):
+            point, grip = np.asarray(point, dtype=np.float64), np.asarray(grip, dtype=np.float64)
+            if point.shape != (2, 3) or grip.shape != (2,) or not np.all(np.isfinite(point)):
+                raise ValueError(f"plan step {i}: want finite targets [2, 3] and grip [2], got {point.shape} and {grip.shape}")
+            checked.append((point, grip))
+        if not checked:
+            raise ValueError("a plan needs at least one step")
+        self._plan = checked
+
+    @property
     def plan_length(self) -> int:
         """Control steps the sketch takes (the env's horizon should be at least this)."""
         return len(self._plan)
