@@ -18,7 +18,7 @@ from PIL import Image
 from equibot.envs.pusht import PushTEnv
 from equibot.evaluation.protocol import aggregate, evaluate_run
 from equibot.evaluation.report import write_data_efficiency_results, write_results, write_task_grid_figure
-from equibot.evaluation.rollout import evaluate
+from equibot.evaluation.rollout import cloud_schedule, evaluate
 from equibot.evaluation.stats import paired_difference, summarize, wilson_interval
 from equibot.tasks import METHODS, build_policy, get_task
 
@@ -210,6 +210,77 @@ class _EarlyEnv(gym.Env):
         return self._obs(), 0.0, self.t == 3, False, {"score": s, "max_score": max(s, 0.1), "success": s >= 0.95}
 
 
+class _CountingEnv(gym.Env):
+    """The x of every point of a rendered cloud is the step it was rendered at, the state always the
+    current step; has the mobile tasks' ``observe_clouds`` switch and counts the clouds it renders."""
+
+    renders = 0
+
+    def __init__(self, scene=None, render_mode=None):
+        self.observation_space = spaces.Dict({"pc": spaces.Box(-np.inf, np.inf, (8, 3), np.float32),
+                                              "state": spaces.Box(-np.inf, np.inf, (9,), np.float32)})
+        self.action_space = spaces.Box(-np.inf, np.inf, (3,), np.float64)
+        self.observe_clouds = True
+
+    def _obs(self, render: bool):
+        if render:
+            type(self).renders += 1
+            self.pc = np.stack([np.full(8, self.t), np.arange(8), np.zeros(8)], axis=1).astype(np.float32)
+        return {"pc": self.pc.copy(), "state": np.full(9, self.t, np.float32)}
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return self._obs(True), {"score": 0.0, "max_score": 0.0, "success": False}
+
+    def step(self, action):
+        self.t += 1
+        return self._obs(self.observe_clouds), 0.0, False, self.t >= 21, {"score": 0.0, "max_score": 0.0, "success": False}
+
+
+class _WindowPolicy(DummyPolicy):
+    """Keeps the steps of every window's clouds and states."""
+
+    def __init__(self, **kw):
+        super().__init__(**kw)
+        self.windows = []
+
+    def predict_action_chunk(self, obs, initial_noise=None):
+        self.windows.append((obs["pc"][:, :, 0, 0].tolist(), obs["state"][:, :, 0].tolist()))
+        return torch.zeros(obs["pc"].shape[0], self.config.pred_horizon, 3)
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+@pytest.mark.parametrize("ho, ha", [(2, 8), (2, 5), (3, 3)])
+def test_unread_clouds_are_not_rendered_and_every_window_holds_its_own_steps_clouds(task, workers, ho, ha):
+    t = dataclasses.replace(task, make_env=_CountingEnv, max_episode_steps=50)
+    windows, renders = {}, {}
+    for skip in (False, True):
+        _CountingEnv.renders = 0
+        policy = _WindowPolicy(ho=ho, ha=ha)
+        res = evaluate(policy, t, "original", [0, 1, 2], num_workers=workers, progress=False, skip_unread_clouds=skip)
+        assert [r["steps"] for r in res] == [21] * 3
+        windows[skip], renders[skip] = policy.windows, _CountingEnv.renders
+        for pcs, states in policy.windows:
+            assert pcs == states  # each cloud is its own step's
+    assert windows[True] == windows[False]
+    chunks = math.ceil(21 / ha)
+    if workers == 1:  # the counter lives in this process
+        assert renders[False] == 3 * 22
+        assert renders[True] == 3 * (1 + 21 - sum(min(ha - ho, 21 - c * ha) for c in range(chunks)))
+
+
+def test_cloud_schedule_is_recorded(task, tiny_equibot, tmp_path):
+    assert cloud_schedule(task) == "every step"  # Push T has no camera to skip
+    t = dataclasses.replace(task, make_env=_CountingEnv, max_episode_steps=21)
+    assert cloud_schedule(t) == "read only"
+    assert cloud_schedule(t, skip_unread_clouds=False) == "every step"
+    tiny_equibot.save_pretrained(tmp_path / "run" / "checkpoints" / "step_0000010")
+    for skip, clouds in ((True, "read only"), (False, "every step")):
+        evaluate_run(tmp_path / "run", t, ["original"], episodes=1, num_workers=1, progress=False, skip_unread_clouds=skip)
+        assert json.loads((tmp_path / "run" / "eval" / "original.json").read_text())["clouds"] == clouds
+
+
 def test_finished_episodes_stop(task):
     t = dataclasses.replace(task, make_env=_EarlyEnv, max_episode_steps=50)
     _EarlyEnv.steps_taken = 0
@@ -346,7 +417,7 @@ def test_evaluate_run_and_aggregate(task, tiny_equibot, tmp_path):
         assert [(e["checkpoint"], e["seed"]) for e in eps] == [
             ("step_0000020", 500), ("step_0000020", 501), ("step_0000030", 500), ("step_0000030", 501)]
         stored = json.loads((run / "eval" / f"{setup}.json").read_text())
-        assert stored["seeds"] == [500, 501] and stored["episodes"] == eps
+        assert stored["seeds"] == [500, 501] and stored["episodes"] == eps and stored["clouds"] == "every step"
     assert len(list((run / "eval" / "videos").glob("*.gif"))) == 2  # one per setup, newest checkpoint
     agg = aggregate({"equibot": [run]}, ["original", "RSP"])
     assert agg["equibot"]["RSP"]["n"] == 4

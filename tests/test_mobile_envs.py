@@ -53,6 +53,32 @@ def test_reset_and_step_are_deterministic(env_cls):
         env.close()
 
 
+def test_a_step_without_the_camera_repeats_the_last_cloud_and_draws_nothing():
+    rng = np.random.default_rng(0)
+    actions = [_action(rng) for _ in range(3)]
+    seeing, skipping = BoxClosingEnv(num_points=64), BoxClosingEnv(num_points=64)
+    try:
+        first, _ = seeing.reset(seed=2)
+        first_b, _ = skipping.reset(seed=2)
+        np.testing.assert_array_equal(first["pc"], first_b["pc"])
+        seen = [seeing.step(a)[0] for a in actions[:2]]
+        rng_state = skipping.np_random.bit_generator.state
+        skipping.observe_clouds = False
+        skipped = [skipping.step(a)[0] for a in actions[:2]]
+        for obs_seen, obs_skipped in zip(seen, skipped):
+            np.testing.assert_array_equal(obs_skipped["pc"], first["pc"])  # the reset's cloud, again
+            np.testing.assert_array_equal(obs_skipped["state"], obs_seen["state"])  # the physics is the same
+        assert not np.array_equal(seen[-1]["pc"], first["pc"])
+        assert skipping.np_random.bit_generator.state == rng_state  # no subsampling draw
+        skipping.observe_clouds = True
+        obs = skipping.step(actions[2])[0]
+        assert not np.array_equal(obs["pc"], first["pc"])
+        np.testing.assert_array_equal(obs["state"], seeing.step(actions[2])[0]["state"])
+    finally:
+        seeing.close()
+        skipping.close()
+
+
 def test_state_layout_fields():
     env = BoxClosingEnv(num_points=64)
     try:

@@ -336,7 +336,8 @@ def cmd_eval(a: argparse.Namespace) -> None:
         try:
             res = evaluate_run(Path(run), task, a.setups, a.episodes, 1 if a.checkpoints is None else a.checkpoints, num_workers=a.workers,
                                num_videos=a.videos, paired_noise=not a.independent_noise, step=a.step,
-                               inference_backend=a.backend, seed_base=a.seed_start)
+                               inference_backend=a.backend, seed_base=a.seed_start,
+                               skip_unread_clouds=not a.every_cloud)
         except KeyboardInterrupt as e:
             e.hint = f"Every finished episode is kept under {Path(run) / 'eval'}; the same command continues from them."
             raise
@@ -389,7 +390,8 @@ def _eval_policy(a: argparse.Namespace) -> None:
     try:
         table = evaluate_policy(directory, task, a.setups, a.episodes, out, label=label, spec=a.policy,
                                 seed_start=a.seed_start, num_workers=a.workers, num_videos=a.videos,
-                                paired_noise=not a.independent_noise, inference_backend=a.backend)
+                                paired_noise=not a.independent_noise, inference_backend=a.backend,
+                                skip_unread_clouds=not a.every_cloud)
     except KeyboardInterrupt as e:
         e.hint = f"Every finished episode is kept under {out}; the same command continues from them."
         raise
@@ -886,6 +888,10 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--independent-noise", action="store_true",
                    help="do not rotate the diffusion noise with a rotated scene (by default it is, which pairs each "
                         "rotated episode with the same seed's original one and changes no method's score distribution)")
+    e.add_argument("--every-cloud", action="store_true",
+                   help="render and subsample every step's cloud, also those no policy window reads (by default "
+                        "the mobile tasks skip them, which takes nearly half the time off a Box Closing episode; "
+                        "evaluation files without a 'clouds' entry observed every cloud, and this reproduces their episodes)")
     e.add_argument("--backend", default="eager", choices=BACKEND_CHOICES, help=BACKEND_HELP)
     e.set_defaults(func=cmd_eval)
 

@@ -33,6 +33,9 @@ def play(job: tuple[str, str, int]) -> dict:
     env = get_task(task_name).make_env(scene=None if setup == "original" else setup)
     try:
         obs, _ = env.reset(seed=seed)
+        # The demonstrator reads the state, never the cloud: without the camera the episode is the
+        # same (tests/test_mobile_envs.py) and about twice as fast.
+        env.unwrapped.observe_clouds = False
         ep = record_episode(env, obs, MobileExpert(env, seed=seed + 1).act, seed, t0)
     finally:
         env.close()

@@ -17,7 +17,8 @@ with fixed episode seeds):
 
 Files: ``run_dir/eval/<setup>.json`` (written atomically) holds ``{"format": "equibot-eval",
 "version": 1, "task", "setup", "seeds", "checkpoints", "sample_seed", "noise" ("paired" or
-"independent", see :func:`~equibot.evaluation.rollout.evaluate`), "checkpoint_sha256" ({name: SHA-256
+"independent", see :func:`~equibot.evaluation.rollout.evaluate`), "clouds" ("read only" or "every
+step", :func:`~equibot.evaluation.rollout.cloud_schedule`), "checkpoint_sha256" ({name: SHA-256
 of its ``model.safetensors``}), "episodes": [{"seed", "score", "success", "steps", "checkpoint"},
 ...]}``. :func:`aggregate` refuses a file whose checkpoints no longer exist in the run or were
 replaced (another SHA-256): its scores belong to a model that is gone; GIFs of the first ``num_videos`` seeds of the
@@ -33,7 +34,7 @@ from typing import Sequence
 
 from ..tasks import TaskSpec
 from ..io import atomic_write_text, file_sha256
-from .rollout import evaluate
+from .rollout import cloud_schedule, evaluate
 from .seeds import TEST_SEEDS, episode_seeds
 from .stats import summarize
 
@@ -77,6 +78,7 @@ def evaluate_run(
     paired_noise: bool = True,
     step: int | None = None,
     inference_backend: str = "eager",
+    skip_unread_clouds: bool = True,
 ) -> dict:
     """Evaluate the last ``num_checkpoints`` checkpoints of a run on every setup.
 
@@ -98,7 +100,9 @@ def evaluate_run(
     them (a partial file made with other settings or checkpoints is ignored).
 
     ``inference_backend`` is where the policies' noise-prediction network runs
-    (:func:`equibot.runtime.load_for_inference`).
+    (:func:`equibot.runtime.load_for_inference`). ``skip_unread_clouds`` is
+    :func:`~equibot.evaluation.rollout.evaluate`'s (recorded in each file as ``"clouds"``,
+    :func:`~equibot.evaluation.rollout.cloud_schedule`).
 
     With ``step``, only the checkpoint of that training step is evaluated (``num_checkpoints`` is
     ignored) and everything goes to ``run_dir/eval/step_<step>/`` instead, so an intermediate
@@ -140,6 +144,7 @@ def evaluate_run(
 
     policies = {}
     hashes = {c.name: checkpoint_sha256(c) for c in ckpts}
+    clouds = cloud_schedule(task, skip_unread_clouds)
     out: dict[str, list[dict]] = {}
     for setup in setups:
         if num_videos > 0 and video_dir.is_dir():
@@ -149,7 +154,7 @@ def evaluate_run(
         progress_file = eval_dir / f".{setup}.partial.json"
         settings = {"task": task.name, "setup": setup, "seeds": seeds, "checkpoint_sha256": hashes,
                     "sample_seed": int(sample_seed), "noise": "paired" if paired_noise else "independent",
-                    "max_episode_steps": int(task.max_episode_steps)}
+                    "max_episode_steps": int(task.max_episode_steps), "clouds": clouds}
         kept = _read_partial(progress_file, settings)
         for ci, ckpt in enumerate(ckpts):
             if ckpt.name not in policies:
@@ -171,6 +176,7 @@ def evaluate_run(
                 num_videos=num_videos if newest else 0,
                 sample_seed=sample_seed,
                 paired_noise=paired_noise,
+                skip_unread_clouds=skip_unread_clouds,
                 progress=progress,
                 desc=f"{run_dir.name} {ckpt.name} {setup}",
                 done={int(seed): r for seed, r in finished.items()},
@@ -187,6 +193,7 @@ def evaluate_run(
             "checkpoint_sha256": hashes,
             "sample_seed": int(sample_seed),
             "noise": "paired" if paired_noise else "independent",
+            "clouds": clouds,
             "episodes": eps,
         }
         atomic_write_text(eval_dir / f"{setup}.json", json.dumps(record, indent=1) + "\n")

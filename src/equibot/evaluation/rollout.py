@@ -20,6 +20,15 @@ Protocol of :func:`evaluate` (one call = one policy × one OOD setup × a list o
 * Each observed cloud ``[N, 3]`` is subsampled once, when it arrives, to
   ``policy.config.num_points`` points: without replacement when ``N`` is larger, with replacement
   when smaller, unchanged when equal.
+* Unread clouds are not rendered (``skip_unread_clouds=True``, the default): of the ``Ha`` steps
+  of a chunk only the last ``Ho`` observations reach the next window, so for the others an
+  environment that can skip its camera (an ``observe_clouds`` attribute, as the mobile tasks'
+  :class:`~equibot.envs.mobile.base.MobileBimanualEnv`) is told to, and the episode's history
+  repeats its last cloud there (no subsampling, no draw from the stream). The windows the policy
+  sees hold only clouds of their own steps, as with every cloud rendered, but the environment's
+  and the episode's subsampling streams advance only at rendered clouds, so an episode's points
+  (and, through them, its result) differ from those of ``skip_unread_clouds=False``. Environments
+  without the attribute render every step either way.
 * Reproducibility: every episode owns its random streams, derived from ``(sample_seed, seed)`` by
   :class:`numpy.random.SeedSequence`: a numpy Generator for the point subsampling and a
   ``torch.Generator`` for the diffusion noise (``x_T`` of every chunk and, for DDPM, the noise of
@@ -189,6 +198,20 @@ def episode_streams(sample_seed: int, seed: int) -> tuple[np.random.Generator, t
     return np.random.default_rng(np_ss), gen
 
 
+def cloud_schedule(task: TaskSpec, skip_unread_clouds: bool = True) -> str:
+    """How :func:`evaluate` observes ``task``'s clouds: ``"read only"`` when it skips the unread
+    ones (``skip_unread_clouds`` and the task's environment has an ``observe_clouds`` switch),
+    ``"every step"`` otherwise (the value recorded in evaluation files; files without it are
+    ``"every step"``)."""
+    if not skip_unread_clouds:
+        return "every step"
+    env = task.make_env()
+    try:
+        return "read only" if hasattr(env.unwrapped, "observe_clouds") else "every step"
+    finally:
+        env.close()
+
+
 def subsample_cloud(pc: np.ndarray, num_points: int, rng: np.random.Generator) -> np.ndarray:
     """``pc`` [N, 3] -> [num_points, 3]: without replacement if N > num_points, with replacement if
     N < num_points, unchanged if equal."""
@@ -229,7 +252,9 @@ class _EnvGroup(gym.Env):
     finished member keeps its last observation); action ``[k, A]`` (rows of finished or padding
     slots are ignored). The group itself never terminates; per-slot progress is in ``info``:
     ``done`` [k] bool, ``score`` [k] float64 (``info[score_key]``), ``success`` [k] bool (see
-    :func:`evaluate`), ``steps`` [k] int64 and ``video`` [k] (path of the written GIF or "").
+    :func:`evaluate`), ``steps`` [k] int64, ``video`` [k] (path of the written GIF or "") and
+    ``fresh_cloud`` [k] bool (the last observation's cloud was rendered for it; False only after
+    :meth:`observe_clouds` turned a member's camera off).
     """
 
     metadata = {"render_modes": []}
@@ -284,6 +309,7 @@ class _EnvGroup(gym.Env):
         self._ever_success = np.zeros(self.k, dtype=bool)
         self._steps = np.zeros(self.k, dtype=np.int64)
         self._video = np.array([""] * self.k, dtype=object)
+        self._fresh = np.ones(self.k, dtype=bool)
         self._rotation = np.tile(np.eye(3), (self.k, 1, 1))
         self._frames: list[list[np.ndarray]] = [[] for _ in range(n)]
 
@@ -306,8 +332,16 @@ class _EnvGroup(gym.Env):
             "success": success.copy(),
             "steps": self._steps.copy(),
             "video": self._video.copy(),
+            "fresh_cloud": self._fresh.copy(),
             "scene_rotation": self._rotation.copy(),
         }
+
+    def observe_clouds(self, on: bool) -> None:
+        """Turn the camera of every member that can skip it (``observe_clouds`` attribute) on or off
+        for the following steps; members without it keep rendering."""
+        for env in self.envs:
+            if hasattr(env.unwrapped, "observe_clouds"):
+                env.unwrapped.observe_clouds = bool(on)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
@@ -326,6 +360,7 @@ class _EnvGroup(gym.Env):
             if self._done[i]:
                 continue
             obs, _, terminated, truncated, info = env.step(action[i])
+            self._fresh[i] = bool(getattr(env.unwrapped, "observe_clouds", True))
             self._steps[i] += 1
             self._record(i, obs, info)
             if terminated or truncated or self._steps[i] >= self.max_steps:
@@ -391,6 +426,7 @@ def evaluate(
     *,
     chunk_size: int = MAX_ENVS_PER_CHUNK,
     paired_noise: bool = True,
+    skip_unread_clouds: bool = True,
     done: dict[int, dict] | None = None,
     on_result: Callable[[dict], None] | None = None,
 ) -> list[dict]:
@@ -414,6 +450,9 @@ def evaluate(
         sample_seed: seeds the per-episode random streams (point subsampling, diffusion noise).
         paired_noise: rotate each episode's diffusion noise with its scene (see the module
             docstring); needs ``policy.config.action_layout``, otherwise the noise is left as drawn.
+        skip_unread_clouds: do not render the clouds no policy window reads (module docstring);
+            False renders and subsamples every step's cloud (as evaluation files without a
+            ``"clouds"`` entry were made).
         progress / desc: a tqdm bar over finished episodes.
         chunk_size: at most this many episodes run at once.
         done: results of episodes already played (by seed), e.g. kept from an interrupted call:
@@ -462,7 +501,7 @@ def evaluate(
                 chunk = todo[start : start + chunk_size]
                 render = [s in filmed for s in chunk]
                 _run_chunk(policy, task, setup, chunk, render, num_workers, video_dir, sample_seed, bar, paired_noise,
-                           finished, interrupts)
+                           skip_unread_clouds, finished, interrupts)
     finally:
         bar.close()
         if was_training and hasattr(policy, "train"):
@@ -493,6 +532,7 @@ def _run_chunk(
     sample_seed: int,
     bar: Any,
     paired_noise: bool,
+    skip_unread_clouds: bool,
     finished: Callable[[dict], None],
     interrupts: _Interrupts,
 ) -> None:
@@ -596,16 +636,20 @@ def _run_chunk(
                 )
             for b, i in enumerate(active):
                 ctls[i].accept_chunk(pred[b], observed_at=ctls[i].observed_at, ready_at=ctls[i].observed_at)
-            for _ in range(ha):
+            for j in range(ha):
+                # The observation after action j reaches the next window iff j >= ha - ho.
+                if skip_unread_clouds and ha > ho and j in (0, ha - ho):
+                    vec.call("observe_clouds", j == ha - ho)
                 for i in active:
                     actions[i] = ctls[i].next_action()
                 obs, _, _, _, info = vec.step(actions.reshape(workers, k, act_dim))
                 new_done = flat(info["done"])
-                pcs, states = flat(obs["pc"]), flat(obs["state"])
+                pcs, states, fresh = flat(obs["pc"]), flat(obs["state"]), flat(info["fresh_cloud"])
                 for i in active:
                     if not done[i]:
                         t = ctls[i].observed_at + 1.0
-                        ctls[i].observe(Frame(t, subsample_cloud(pcs[i], num_points, streams[i][0]), states[i].copy()))
+                        pc = subsample_cloud(pcs[i], num_points, streams[i][0]) if fresh[i] else ctls[i].history.latest.pc
+                        ctls[i].observe(Frame(t, pc, states[i].copy()))
                 done = new_done.copy()
                 collect(info)
                 if done[active].all():

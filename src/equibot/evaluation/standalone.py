@@ -13,7 +13,7 @@ the results go to ``out_dir``:
   of this call; ``results.md`` (the table) and ``results.png`` beside it
   (:func:`~equibot.evaluation.report.write_results`);
 * ``out_dir/<setup>.json``: the per-episode records, the run evaluation's format (``"format":
-  "equibot-eval"``, ``task``, ``setup``, ``seeds``, ``sample_seed``, ``noise``, ``episodes``: [{``seed``,
+  "equibot-eval"``, ``task``, ``setup``, ``seeds``, ``sample_seed``, ``noise``, ``clouds``, ``episodes``: [{``seed``,
   ``score``, ``success``, ``steps``}, ...]) plus ``policy`` (what was evaluated, e.g.
   ``"pretrained:pusht/equibot"``), ``label``, ``policy_sha256`` (of its ``model.safetensors``) and
   ``max_episode_steps``;
@@ -39,7 +39,7 @@ from ..io import atomic_write_text
 from ..tasks import TaskSpec
 from .protocol import EVAL_FORMAT, EVAL_VERSION, _read_partial, checkpoint_sha256
 from .records import aggregate_records, write_records
-from .rollout import evaluate
+from .rollout import cloud_schedule, evaluate
 from .seeds import TEST_SEEDS, episode_seeds
 
 __all__ = ["evaluate_policy", "RESULTS_NAME"]
@@ -114,6 +114,7 @@ def evaluate_policy(
     sample_seed: int = 0,
     paired_noise: bool = True,
     inference_backend: str = "eager",
+    skip_unread_clouds: bool = True,
 ) -> dict:
     """Evaluate the policy in ``policy_dir`` on every setup into ``out_dir`` (see the module docstring).
 
@@ -125,8 +126,8 @@ def evaluate_policy(
         out_dir: where the files go (created).
         label: the method key of ``results.json`` (e.g. ``"equibot"``).
         spec: how the policy was named (recorded; default ``str(policy_dir)``).
-        num_workers, num_videos, progress, sample_seed, paired_noise, inference_backend: as in
-            :func:`~equibot.evaluation.protocol.evaluate_run`.
+        num_workers, num_videos, progress, sample_seed, paired_noise, inference_backend,
+            skip_unread_clouds: as in :func:`~equibot.evaluation.protocol.evaluate_run`.
 
     Returns:
         ``{label: {setup: summarize(episodes)}}``, what ``results.json`` holds.
@@ -155,13 +156,16 @@ def evaluate_policy(
             )
     out_dir.mkdir(parents=True, exist_ok=True)
     video_dir = out_dir / "videos"
+    clouds = cloud_schedule(task, skip_unread_clouds)
     policy = None
     results: dict[str, list[dict]] = {}  # setup -> episodes
     for setup in setups:
         settings = {"task": task.name, "setup": setup, "seeds": seeds, "policy_sha256": sha, "sample_seed": int(sample_seed),
-                    "noise": "paired" if paired_noise else "independent", "max_episode_steps": int(task.max_episode_steps)}
+                    "noise": "paired" if paired_noise else "independent", "max_episode_steps": int(task.max_episode_steps),
+                    "clouds": clouds}
         done = existing.get(f"{setup}.json")
-        if done is not None and {k: done.get(k) for k in settings} == settings:
+        # records written before the "clouds" key observed every step's cloud
+        if done is not None and {k: done.get(k, "every step" if k == "clouds" else None) for k in settings} == settings:
             results[setup] = done["episodes"]  # already played with these settings
             continue
         progress_file = out_dir / f".{setup}.partial.json"
@@ -178,7 +182,8 @@ def evaluate_policy(
                 old.unlink(missing_ok=True)
         eps = evaluate(policy, task, setup, seeds, num_workers=num_workers,
                        video_dir=video_dir if num_videos > 0 else None, num_videos=num_videos, sample_seed=sample_seed,
-                       paired_noise=paired_noise, progress=progress, desc=f"{label} {setup}",
+                       paired_noise=paired_noise, skip_unread_clouds=skip_unread_clouds, progress=progress,
+                       desc=f"{label} {setup}",
                        done={int(s): r for s, r in kept.items()}, on_result=keep)
         record = {"format": EVAL_FORMAT, "version": EVAL_VERSION, **settings, "policy": spec, "label": label,
                   "episodes": eps}

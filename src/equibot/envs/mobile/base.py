@@ -39,8 +39,16 @@ only when fewer pixels see the objects); ``state`` (:data:`STATE_LAYOUT`) is per
 proprioception: end-effector position, x and z columns of its rotation matrix, gravity direction
 (0, 0, -1), gripper opening in [0, 1] (1 fully open).
 
+Skipping the camera: with ``env.observe_clouds = False`` a :meth:`step` does not render; its
+observation holds the last rendered ``pc`` again (the ``state`` is always current) and draws nothing
+from the env's RNG. :meth:`reset` always renders. The camera is about 60 % of a Box Closing step and
+a policy that executes 8 actions per chunk from 2 observations reads only 2 of every 8 clouds, so
+evaluation (:func:`equibot.evaluation.rollout.evaluate`) turns it off for the steps whose cloud no
+policy window will contain.
+
 ``info``: ``score`` (the task's reward in [0, 1], also the step reward), ``max_score``,
-``success`` (score >= ``success_threshold``) and ``cloud_points`` (pixels that saw an object).
+``success`` (score >= ``success_threshold``) and ``cloud_points`` (pixels that saw an object, in
+the last rendered image).
 Episodes have a fixed length (``truncated`` at ``horizon``; never ``terminated``), as in the
 paper, whose evaluation uses the final reward.
 
@@ -265,6 +273,9 @@ class MobileBimanualEnv(gym.Env):
         self._score_now = 0.0
         self._max_score = 0.0
         self._cloud_points = 0
+        self._last_pc: np.ndarray | None = None
+        #: False: :meth:`step` skips the camera and repeats the last rendered cloud (module docstring).
+        self.observe_clouds = True
         self._view: list | None = None
         self._proj: list | None = None
         if seed is not None:
@@ -389,7 +400,8 @@ class MobileBimanualEnv(gym.Env):
         self._score_now = self._score()
         self._max_score = max(self._max_score, self._score_now)
         truncated = self._steps >= self.horizon
-        return self._obs(), float(self._score_now), False, bool(truncated), self._info()
+        obs = self._obs() if self.observe_clouds else {"pc": self._last_pc.copy(), "state": self._state().astype(np.float32)}
+        return obs, float(self._score_now), False, bool(truncated), self._info()
 
     def render(self) -> np.ndarray:
         """The observation camera's RGB image, uint8 [H, W, 3] (one extra TinyRenderer call)."""
@@ -546,7 +558,8 @@ class MobileBimanualEnv(gym.Env):
         else:
             idx = self.np_random.choice(len(cloud), self.num_points, replace=len(cloud) < self.num_points)
             pc = cloud[idx]
-        return {"pc": pc.astype(np.float32), "state": self._state().astype(np.float32)}
+        self._last_pc = pc.astype(np.float32)
+        return {"pc": self._last_pc.copy(), "state": self._state().astype(np.float32)}
 
     def _state(self) -> np.ndarray:
         parts = []
