@@ -218,7 +218,7 @@ def test_eval_of_a_pretrained_policy_writes_results_in_the_experiments_schema(ro
     monkeypatch.setattr(standalone, "evaluate", spy)
     r_record = json.loads((out / "R.json").read_text())
     (out / "R.json").unlink()
-    settings = {k: r_record[k] for k in ("task", "setup", "seeds", "policy_sha256", "sample_seed", "noise", "max_episode_steps")}
+    settings = {k: r_record[k] for k in ("task", "setup", "seeds", "policy_sha256", "sample_seed", "noise", "max_episode_steps", "clouds")}
     (out / ".R.partial.json").write_text(json.dumps({"settings": settings, "episodes": {"policy": {
         str(TEST_SEEDS.start): r_record["episodes"][0]}}}))
     main(argv)
