@@ -31,7 +31,7 @@ def main() -> None:
         t, sep, path = item.partition("=")
         if not sep or t not in TASKS:
             raise SystemExit(f"--results {item!r}: expected TASK=PATH with TASK one of {', '.join(TASKS)}")
-        paths[t] = Path(path)
+        paths[t] = Path(path).resolve()
         if not paths[t].is_file():
             raise SystemExit(f"--results {item!r}: {path} is not a file")
     found = {t: json.loads(paths[t].read_text()) for t in TASKS if paths[t].exists()}
