@@ -27,3 +27,18 @@ def test_eval_files_keep_the_last_checkpoint_and_differences_pair_by_seed(tmp_pa
         episode_scores(mixed)
     with pytest.raises(SystemExit, match="share no episode seed"):
         paired({1: 0.0}, {2: 0.0})
+
+
+def test_paired_changes_from_records_pair_each_run_with_its_own_original():
+    from paired_changes import paired_changes
+
+    rows = [{"cell": ["m", setup], "run": run, "seed": seed, "score": score, "checkpoint": ck}
+            for run, setup, seed, score, ck in [
+                ("a", "original", 1, 0.5, "step_2"), ("a", "original", 2, 0.7, "step_2"), ("a", "S", 1, 0.2, "step_2"),
+                ("a", "S", 2, 0.6, "step_2"), ("a", "S", 1, 0.9, "step_1"), ("a", "original", 1, 0.0, "step_1"),
+                ("b", "original", 1, 0.1, "step_2"), ("b", "S", 1, 0.4, "step_2"), ("c", "S", 1, 0.4, "step_2")]]
+    out = paired_changes(rows)
+    assert set(out) == {"a", "b"}  # c has no Original episodes
+    assert out["a"]["S"]["mean"] == pytest.approx(-0.2) and out["a"]["S"]["n"] == 2
+    assert (out["a"]["S"]["higher"], out["a"]["S"]["lower"]) == (0, 2)
+    assert out["b"]["S"]["mean"] == pytest.approx(0.3)
