@@ -270,6 +270,26 @@ def test_unread_clouds_are_not_rendered_and_every_window_holds_its_own_steps_clo
         assert renders[True] == 3 * (1 + 21 - sum(min(ha - ho, 21 - c * ha) for c in range(chunks)))
 
 
+def test_skipped_clouds_draw_nothing_from_the_episode_subsampling_stream(task, monkeypatch):
+    """Only rendered clouds are subsampled: the episode's stream advances once per rendered cloud,
+    so a skipped step leaves the points of every later window as they would be had it not been."""
+    import equibot.evaluation.rollout as rollout
+
+    calls = []
+
+    def counting(pc, num_points, rng):
+        calls.append(int(pc[0, 0]))  # the step the cloud was rendered at
+        return subsample(pc, num_points, rng)
+
+    subsample = rollout.subsample_cloud
+    monkeypatch.setattr(rollout, "subsample_cloud", counting)
+    t = dataclasses.replace(task, make_env=_CountingEnv, max_episode_steps=50)
+    _CountingEnv.renders = 0
+    evaluate(_WindowPolicy(ho=2, ha=8), t, "original", [0], num_workers=1, progress=False, skip_unread_clouds=True)
+    assert len(calls) == _CountingEnv.renders == 1 + 21 - (6 + 6 + 5)
+    assert calls == [0, 7, 8, 15, 16]  # the reset, then the last Ho steps of each full chunk
+
+
 def test_cloud_schedule_is_recorded(task, tiny_equibot, tmp_path):
     assert cloud_schedule(task) == "every step"  # Push T has no camera to skip
     t = dataclasses.replace(task, make_env=_CountingEnv, max_episode_steps=21)
