@@ -26,7 +26,8 @@ def cpu_description() -> str:
                     break
     except OSError:
         pass
-    extensions = [f for f in ("avx2", "avx512f", "amx_tile") if f in flags]
+    # avx512_bf16 / amx_tile: native bfloat16 arithmetic (elsewhere PyTorch emulates it, several times slower)
+    extensions = [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_tile") if f in flags]
     return f"{name} ({', '.join(extensions)})" if extensions else name
 
 
@@ -113,4 +114,48 @@ def check_chunk(policy, reference, seed: int = 0, context=contextlib.nullcontext
         return float("nan"), float("nan")
     rel = float((out - ref).norm() / ref.norm())
     equi = float((rout - rot.apply(policy.config.action_layout, out)).norm() / out.norm())
+    return rel, equi
+
+
+def check_training_forward(policy, reference, batch: dict, seed: int = 0, context=contextlib.nullcontext) -> tuple[float, float]:
+    """What a training step computes, checked: the noise prediction of ``compute_loss``'s forward
+    (encoder, canonical action, noised at fixed timesteps, network) on ``batch``, with ``policy``
+    inside ``context()`` (e.g. autocast) and ``reference`` (the same weights, fp32) outside it.
+
+    Returns (relative difference of ``policy``'s prediction from ``reference``'s, rotation-
+    equivariance error of ``policy``'s: the batch and the noise rotated by a random R against R
+    applied to the prediction); ``nan`` where the prediction is not finite. Call it before any
+    optimiser step, while both have the same weights."""
+    import numpy as np
+    import torch
+
+    from equibot import SIM3
+    from equibot.diffusion import add_noise
+    from equibot.geometry import random_rotation
+
+    cfg = policy.config
+    g = torch.Generator().manual_seed(seed)
+    b = batch["pc"].shape[0]
+    noise = torch.randn(b, cfg.pred_horizon, cfg.action_layout.size, generator=g)
+    t = torch.randint(0, cfg.num_train_timesteps, (b,), generator=g)
+    rot = SIM3(random_rotation(np.random.default_rng(seed)))
+    rbatch = {"pc": rot.apply_points(batch["pc"]), "state": rot.apply(cfg.state_layout, batch["state"]),
+              "action": rot.apply(cfg.action_layout, batch["action"])}
+
+    def predict(p, data, eps):
+        ctx = p._encode(data["pc"], data["state"])
+        x0 = p.to_canonical(data["action"], ctx)
+        return p._predict_noise(add_noise(p.noise_scheduler, x0, eps.to(x0), t), t, ctx).float()
+
+    rnoise = rot.apply(cfg.action_layout, noise)
+    with torch.no_grad():
+        ref = predict(reference, batch, noise)
+        with context():
+            out = predict(policy, batch, noise)
+            rout = predict(policy, rbatch, rnoise)
+    out, rout, ref = out.double(), rout.double(), ref.double()
+    if not (torch.isfinite(out).all() and torch.isfinite(rout).all()):
+        return float("nan"), float("nan")
+    rel = float((out - ref).norm() / ref.norm())
+    equi = float((rout - rot.apply(cfg.action_layout, out)).norm() / out.norm())
     return rel, equi

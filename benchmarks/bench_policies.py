@@ -11,7 +11,11 @@ Measures, per policy x configuration x dtype:
 * for every inference row, what it computed: the chunk's relative difference from the fp32 eager
   policy's on the same observation and noise, and its rotation-equivariance error
   (``_common.check_chunk``); a row whose difference exceeds 1e-2 or is not finite is marked
-  **wrong** (its time is not a result).
+  **wrong** (its time is not a result);
+* for every training row, what its step computes: the noise prediction of the training forward on
+  the benchmark's batch, its relative difference from the fp32 prediction with the same weights and
+  its rotation-equivariance error (``_common.check_training_forward``; reported, not judged: a
+  bf16 step is expected to differ at bf16's precision).
 
 Times are medians over ``--repeats`` runs after ``--warmup`` untimed runs. Examples (what produced
 benchmarks/README.md's tables)::
@@ -34,7 +38,7 @@ import sys
 import time
 from datetime import date
 
-from _common import check_chunk, cpu_description, publish_table, spawn_job
+from _common import check_chunk, check_training_forward, cpu_description, publish_table, spawn_job
 
 CONFIGS = {"reference": "reference", "cpu": "cpu"}
 # dtype -> policy.optimize_for_inference back-end (inference kinds only)
@@ -118,6 +122,12 @@ def run_job(job: dict) -> dict:
     times = []
     if job["kind"] == "train":
         batch = _inputs(policy, job["batch"])
+        # what the timed step computes, checked first (while the weights are still the reference's)
+        torch.manual_seed(0)
+        reference = _policy(job["policy"], job["config"], **overrides)
+        context = lambda: _autocast(job["dtype"])  # noqa: E731
+        out["train_rel_diff"], out["train_equivariance_error"] = check_training_forward(policy, reference, batch, context=context)
+        del reference
         opt = _adamw(policy.parameters(), 1e-4, 1e-6)
         ema = EMA(policy)
 
@@ -205,6 +215,7 @@ def main() -> None:
                          "policy.optimize_for_inference('fewcol'), the batch-1 CPU kernel")
     ap.add_argument("--kinds", nargs="+", default=["train32", "train8", "ddim8", "ddpm100"],
                     choices=["train32", "train8", "ddim8", "ddpm100"])
+    ap.add_argument("--note", default="", help="conditions to state with the table (e.g. what else the machine ran)")
     ap.add_argument("--out", help="also write the markdown table to this file")
     ap.add_argument("--resume", action="store_true",
                     help="reuse the finished jobs of an interrupted run with the same --out (kept in OUT.jobs.json)")
@@ -253,10 +264,10 @@ def main() -> None:
     lines = [
         f"Conditions: {cpu_description()}, {os.cpu_count()} cores, torch {torch.__version__}, "
         f"{args.threads} thread(s), random inputs, medians (min–max) of {args.repeats} runs after {args.warmup} warm-up runs, "
-        f"{date.today()}.",
+        f"{date.today()}.{(' ' + args.note) if args.note else ''}",
         "",
-        "| config | policy | dtype | params | train step B=32 | train step B=8 | peak RSS, process / timed steps (train B=32) | chunk DDIM-8 (B=1) | chunk DDPM-100 (B=1) | rel. diff vs fp32 (DDIM-8 / DDPM-100) | equivariance error (DDIM-8 / DDPM-100) | peak RSS, process / timed runs (DDIM-8) | GFLOP train B=32 / denoise step / encoder |",
-        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
+        "| config | policy | dtype | params | train step B=32 | train step B=8 | peak RSS, process / timed steps (train B=32) | chunk DDIM-8 (B=1) | chunk DDPM-100 (B=1) | rel. diff vs fp32 (DDIM-8 / DDPM-100) | equivariance error (DDIM-8 / DDPM-100) | peak RSS, process / timed runs (DDIM-8) | GFLOP train B=32 / denoise step / encoder | training's noise prediction: rel. diff vs fp32 / equivariance error (B=32 or 8) |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|",
     ]
     for config, policy, dtype, c in rows:
         def t(kind):
@@ -282,9 +293,11 @@ def main() -> None:
         fl = "–"
         if "train32" in c and "gflop" in c["train32"] and "ddim8" in c and "gflop_denoise_step" in c["ddim8"]:
             fl = f"{c['train32']['gflop']:.1f} / {c['ddim8']['gflop_denoise_step']:.2f} / {c['ddim8']['gflop_encoder']:.2f}"
+        trained = next((c[k] for k in ("train32", "train8") if k in c and "train_rel_diff" in c[k]), None)
+        tr = "–" if trained is None else f"{trained['train_rel_diff']:.1e} / {trained['train_equivariance_error']:.1e}"
         params = next(iter(c.values()))["params"]
         lines.append(f"| {config} | {policy} | {dtype} | {params:,} | {t('train32')} | {t('train8')} | {mem('train32')} | "
-                     f"{t('ddim8')} | {t('ddpm100')} | {checked('rel_diff')} | {checked('equivariance_error')} | {mem('ddim8')} | {fl} |")
+                     f"{t('ddim8')} | {t('ddpm100')} | {checked('rel_diff')} | {checked('equivariance_error')} | {mem('ddim8')} | {fl} | {tr} |")
     publish_table("\n".join(lines), args.out, "bench_policies.py")
 
 

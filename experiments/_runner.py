@@ -64,6 +64,9 @@ def add_training_options(ap) -> None:
                     help="train these methods with --compile (e.g. equibot: faster steps on long runs)")
     ap.add_argument("--state-every", type=int, default=None, metavar="N",
                     help="save each run's training state every N steps, so a killed run loses at most N steps")
+    ap.add_argument("--mixed-precision", choices=["no", "bf16"], default=None,
+                    help="every run's equibot train --mixed-precision (bf16: fast only on CPUs with native "
+                         "bfloat16, avx512_bf16 or AMX); default: each run's own (no)")
     ap.add_argument("--set", dest="config_overrides", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a field of every run's policy config (equibot train --set), e.g. --set num_points=512")
 
@@ -148,6 +151,8 @@ def train_overrides(args, method: str) -> list[str]:
         out += ["--compile"]
     if getattr(args, "state_every", None):
         out += ["--state-every", str(args.state_every)]
+    if getattr(args, "mixed_precision", None):
+        out += ["--mixed-precision", args.mixed_precision]
     for item in getattr(args, "config_overrides", None) or []:
         out += ["--set", item]
     return out

@@ -258,3 +258,18 @@ def test_set_overrides_the_policy_config_and_resume_keeps_it(demos, tmp_path, ca
     assert "layouts come from the task" in cli_error(capsys, base + ["--run", str(tmp_path / "x"), "--set", "state_layout=[]"])
     assert "FIELD=VALUE" in cli_error(capsys, base + ["--run", str(tmp_path / "x"), "--set", "num_points"])
     assert not (tmp_path / "x").exists()
+
+
+def test_mixed_precision_is_a_setting_of_the_run_that_resume_keeps(demos, tmp_path, capsys):
+    run = tmp_path / "bf16"
+    base = ["train", "--task", "pusht", "--method", "dp", "--data", str(demos), "--run", str(run), "--batch-size", "4",
+            "--set", "down_dims=[8, 16]"]
+    main(base + ["--steps", "2", "--mixed-precision", "bf16"])
+    assert json.loads((run / "train_config.json").read_text())["mixed_precision"] == "bf16"
+    main(base + ["--steps", "3", "--resume"])  # left out: the run's
+    assert json.loads((run / "train_config.json").read_text())["mixed_precision"] == "bf16"
+    assert [s for s, _ in _losses(run)][-1] == 3
+    err = cli_error(capsys, base + ["--steps", "4", "--resume", "--mixed-precision", "no"])
+    assert "trained with mixed_precision=bf16, not no" in err
+    main(["train", "--task", "pusht", "--method", "dp", "--data", str(demos), "--run", str(tmp_path / "fp32"), *TINY])
+    assert json.loads((tmp_path / "fp32" / "train_config.json").read_text())["mixed_precision"] == "no"

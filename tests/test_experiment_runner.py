@@ -91,3 +91,18 @@ def test_sh_sets_the_threads_of_the_step(tmp_path):
     assert [x for x in log.read_text().splitlines() if x.startswith("threads")] == ["threads 1 1", "threads 2 2"]
     with pytest.raises(SystemExit, match="command failed"):
         sh([sys.executable, "-c", "raise SystemExit(3)"], log)
+
+
+def test_training_options_pass_through_to_equibot_train():
+    import argparse
+
+    from _runner import add_training_options, train_overrides
+
+    ap = argparse.ArgumentParser()
+    add_training_options(ap)
+    args = ap.parse_args(["--compile", "equibot", "--state-every", "500", "--mixed-precision", "bf16",
+                          "--set", "num_points=256"])
+    assert train_overrides(args, "equibot") == ["--compile", "--state-every", "500", "--mixed-precision", "bf16",
+                                                "--set", "num_points=256"]
+    assert train_overrides(args, "dp") == ["--state-every", "500", "--mixed-precision", "bf16", "--set", "num_points=256"]
+    assert train_overrides(ap.parse_args([]), "dp") == []

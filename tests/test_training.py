@@ -122,6 +122,22 @@ def test_training_state_every_n_steps_without_checkpoints(store, tmp_path, monke
         TrainConfig(state_every=0)
 
 
+def test_mixed_precision_runs_the_forward_under_bf16_autocast_and_one_process_may_mix_settings(store, tmp_path):
+    ds = WindowDataset(store, CFG.obs_horizon, CFG.pred_horizon, num_points=32)
+    seen = {}
+    for i, precision in enumerate(("no", "bf16", "no")):  # a later trainer in one process may take another precision
+        policy = EquiBotPolicy(CFG)
+        modes = []
+        policy.register_forward_pre_hook(
+            lambda m, args: modes.append((torch.is_autocast_enabled("cpu"), torch.get_autocast_dtype("cpu"))))
+        tc = TrainConfig(steps=2, batch_size=4, warmup_steps=1, mixed_precision=precision)
+        out = Trainer(policy, ds, tc, tmp_path / f"{i}_{precision}", progress=False).train()
+        assert out["step"] == 2 and all(np.isfinite(out["losses"]))
+        assert all(p.dtype == torch.float32 for p in policy.parameters())  # the weights stay float32
+        seen[precision] = set(modes)
+    assert seen["no"] == {(False, torch.get_autocast_dtype("cpu"))} and seen["bf16"] == {(True, torch.bfloat16)}
+
+
 def test_run_directory_artefacts(store, tmp_path):
     trainer = _trainer(store, tmp_path / "run", steps=4)
     trainer.train()

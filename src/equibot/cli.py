@@ -143,13 +143,16 @@ def cmd_demos(a: argparse.Namespace) -> None:
 def train_run(task_name: str, method_name: str, data: Path, run_dir: Path, seed: int | None = None, steps: int | None = None,
               num_demos: int | None = None, batch_size: int | None = None, resume: bool = False, lr: float | None = None,
               policy_overrides: dict | None = None, progress: bool = True, stop_after: int | None = None,
-              compile: bool = False, state_every: int | None = None, overwrite: bool = False) -> dict:
+              compile: bool = False, state_every: int | None = None, overwrite: bool = False,
+              mixed_precision: str | None = None) -> dict:
     """Train one task x method run into ``run_dir`` (see :mod:`equibot.training` for its layout).
 
     A new run needs an empty or absent ``run_dir``; ``resume`` continues the run there (settings
     left None are taken from it; a finished run returns at once with ``"finished": True``);
     ``overwrite`` first deletes the run there (see :mod:`equibot.rundir`). ``seed`` (default 0)
     fixes everything: initial weights, batches, noise, point subsampling and augmentation.
+    ``mixed_precision`` (``"no"``, the default, or ``"bf16"``: autocast, see
+    :class:`~equibot.training.TrainConfig`) is a setting of the run, kept by ``resume``.
     Returns the trainer's result (:meth:`Trainer.train`) plus ``"seconds"``, ``"finished"``
     (nothing was left to train) and ``"extended_from"`` (the finished run's steps when a resume
     trains it further, else None).
@@ -175,6 +178,7 @@ def train_run(task_name: str, method_name: str, data: Path, run_dir: Path, seed:
         steps = plan.train.get("steps") if steps is None else steps
         batch_size = plan.train.get("batch_size") if batch_size is None else batch_size
         lr = plan.train.get("lr") if lr is None else lr
+        mixed_precision = plan.train.get("mixed_precision") if mixed_precision is None else mixed_precision
     elif not overwrite:
         check_new_run(run_dir)
     seed = 0 if seed is None else seed
@@ -222,7 +226,8 @@ def train_run(task_name: str, method_name: str, data: Path, run_dir: Path, seed:
         dataset = AugmentedWindows(dataset, aug, seed=seed)
         meta["augmentation"] = aug.__dict__
     train_kw = dict(task.train_overrides)
-    train_kw.update({k: v for k, v in dict(steps=steps, batch_size=batch_size, lr=lr).items() if v is not None})
+    train_kw.update({k: v for k, v in dict(steps=steps, batch_size=batch_size, lr=lr,
+                                           mixed_precision=mixed_precision).items() if v is not None})
     train_kw["seed"] = seed
     train_kw["compile"] = compile
     train_kw["save_every"] = max(1, train_kw.get("steps", 1000) // 5)
@@ -286,7 +291,8 @@ def cmd_train(a: argparse.Namespace) -> None:
     _set_threads(a.threads)
     overrides = parse_config_overrides(a.config_overrides, a.method)
     out = train_run(a.task, a.method, Path(a.data), Path(a.run), a.seed, a.steps, a.num_demos, a.batch_size, a.resume, a.lr,
-                    policy_overrides=overrides or None, compile=a.compile, state_every=a.state_every, overwrite=a.overwrite)
+                    policy_overrides=overrides or None, compile=a.compile, state_every=a.state_every, overwrite=a.overwrite,
+                    mixed_precision=a.mixed_precision)
     if out["finished"]:
         print(f"{a.run}: already finished (trained to step {out['step']}); nothing to do. To train it further, add "
               f"--steps N with N > {out['step']} to this command: it continues from step {out['step']} with the "
@@ -850,6 +856,12 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--compile", action="store_true",
                    help="torch.compile the networks: faster steps on long runs (about 10-25 %% on CPU), after "
                         "minutes of compilation (needs a C++ compiler on CPU)")
+    t.add_argument("--mixed-precision", choices=["no", "bf16"], default=None,
+                   help="bf16: the networks' products in bfloat16 under autocast (the encoder's fused point and "
+                        "edge layers and the loss stay float32); faster only on CPUs with native bfloat16 "
+                        "(avx512_bf16 or AMX; elsewhere it is emulated and several times slower) and on GPUs. "
+                        "Default no; with --resume, the run's. docs/training.md has the measured speed and "
+                        "equivariance error")
     t.add_argument("--set", dest="config_overrides", action="append", default=[], metavar="FIELD=VALUE",
                    help="override a field of the method's policy config, the value as JSON (repeat: --set num_points=512 "
                         "--set 'down_dims=[64, 128, 256]'); recorded in run.json and kept by --resume")

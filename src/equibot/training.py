@@ -72,7 +72,11 @@ class TrainConfig:
             checkpoint). Smaller than ``save_every`` on long runs that may be killed: a training
             state is cheap to write and does not count as a checkpoint for evaluation.
         keep_checkpoints: how many EMA checkpoints to keep (the evaluation protocol uses the last 5).
-        mixed_precision: "no" or "bf16" (autocast).
+        mixed_precision: "no" or "bf16": the loss's forward under ``torch.autocast`` in bfloat16 (the
+            backward follows it; weights, optimiser and EMA stay float32; the encoder's fused layers
+            opt out, see :mod:`equibot.nn.vn_fused`). Fast only where the hardware has bfloat16
+            arithmetic (CPUs with avx512_bf16 or AMX, recent GPUs); ``docs/training.md`` has the
+            measured speed and equivariance error.
         compile: compile the policy's networks with torch.compile before training (see
             ``DiffusionPolicyBase.compile_networks``: faster steps for long runs, minutes of
             compilation first; needs a C++ compiler on CPU).
@@ -243,8 +247,10 @@ class Trainer:
         # EquiBot keeps reference parameters that take no part in the forward pass (see
         # nn.sim3_encoder); DDP must be told, or it waits for their gradients.
         ddp = DistributedDataParallelKwargs(find_unused_parameters=True)
-        self.accelerator = Accelerator(mixed_precision=config.mixed_precision, kwargs_handlers=[ddp],
-                                       cpu=not torch.cuda.is_available())
+        # Autocast is the trainer's own (see _optimize), not accelerate's mixed_precision: accelerate
+        # keeps that setting in process-wide state, so a second trainer in the same process with
+        # another precision would be refused.
+        self.accelerator = Accelerator(kwargs_handlers=[ddp], cpu=not torch.cuda.is_available())
         self.is_main = self.accelerator.is_main_process
         self.world, self.rank = self.accelerator.num_processes, self.accelerator.process_index
         if config.batch_size % self.world:
@@ -375,7 +381,7 @@ class Trainer:
         """One optimisation step on the global batch of ``step``: (mean loss, gradient norm or None)."""
         cfg = self.config
         batch, noise, timesteps = self._global_batch(step)
-        with self.accelerator.autocast():
+        with torch.autocast(self.accelerator.device.type, dtype=torch.bfloat16, enabled=cfg.mixed_precision == "bf16"):
             loss = self.model(batch, noise=noise, timesteps=timesteps)
         if not torch.isfinite(loss):
             raise FloatingPointError(
