@@ -5,6 +5,7 @@ import os
 import signal
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -281,3 +282,19 @@ def test_a_resumed_run_logs_each_step_once(store, tmp_path):
     assert steps == list(range(1, 7))
     losses = [json.loads(line)["loss"] for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert losses == full["losses"]
+
+
+def test_bf16_on_a_cpu_without_bfloat16_arithmetic_warns(store, tmp_path, monkeypatch):
+    import equibot.runtime as runtime
+
+    ds = WindowDataset(store, CFG.obs_horizon, CFG.pred_horizon, num_points=32)
+    tc = TrainConfig(steps=1, batch_size=4, warmup_steps=1, mixed_precision="bf16")
+    monkeypatch.setattr(runtime, "cpu_has_native_bf16", lambda: False)
+    with pytest.warns(UserWarning, match="emulates it"):
+        Trainer(EquiBotPolicy(CFG), ds, tc, tmp_path / "a", progress=False)
+    for native in (True, None):  # native, or not known: no warning
+        monkeypatch.setattr(runtime, "cpu_has_native_bf16", lambda: native)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", UserWarning)
+            Trainer(EquiBotPolicy(CFG), ds, tc, tmp_path / str(native), progress=False)
+    assert runtime.cpu_has_native_bf16() in (True, False, None)

@@ -10,6 +10,9 @@ hundreds of MB of activations then touches fresh pages every step (measurements:
 the same step takes a few page faults; peak memory is unchanged, but the process does not shrink
 between steps. ``equibot train`` and ``equibot quickstart`` apply it.
 
+``cpu_has_native_bf16()`` tells whether bfloat16 training (``--mixed-precision bf16``) can be fast
+on this CPU; the trainer warns where it cannot.
+
 ``use_offscreen_rendering()`` makes MuJoCo (the Robomimic tasks) render offscreen through EGL
 unless ``MUJOCO_GL`` already names a backend. The ``equibot`` command applies it before any
 command runs.
@@ -41,6 +44,22 @@ def retain_freed_memory() -> bool:
         return False
     mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
     return bool(mallopt(_M_MMAP_THRESHOLD, _MAX_MMAP_THRESHOLD)) and bool(mallopt(_M_TRIM_THRESHOLD, 2**31 - 1))
+
+
+def cpu_has_native_bf16() -> bool | None:
+    """Whether this CPU has bfloat16 arithmetic (``avx512_bf16`` or ``amx_bf16`` among its Linux
+    flags), without which PyTorch emulates bfloat16 several times slower than float32; None where
+    it cannot be told (no ``/proc/cpuinfo``)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip() == "flags":
+                    flags = set(value.split())
+                    return "avx512_bf16" in flags or "amx_bf16" in flags
+    except OSError:
+        pass
+    return None
 
 
 def use_offscreen_rendering(backend: str = "egl") -> str:

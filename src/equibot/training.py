@@ -42,6 +42,7 @@ import shutil
 import signal
 import threading
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -251,6 +252,14 @@ class Trainer:
         # keeps that setting in process-wide state, so a second trainer in the same process with
         # another precision would be refused.
         self.accelerator = Accelerator(kwargs_handlers=[ddp], cpu=not torch.cuda.is_available())
+        if config.mixed_precision == "bf16" and self.accelerator.device.type == "cpu":
+            from .runtime import cpu_has_native_bf16
+
+            if cpu_has_native_bf16() is False:
+                warnings.warn(
+                    "mixed_precision='bf16' on a CPU without bfloat16 arithmetic (no avx512_bf16 or amx_bf16 flag): "
+                    "PyTorch emulates it, and a step takes several times longer than in float32; train with "
+                    "--mixed-precision no here", stacklevel=2)
         self.is_main = self.accelerator.is_main_process
         self.world, self.rank = self.accelerator.num_processes, self.accelerator.process_index
         if config.batch_size % self.world:
