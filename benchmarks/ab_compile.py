@@ -1,18 +1,23 @@
-"""Eager vs ``policy.compile_networks()``, interleaved in one process (a benchmark, not a test).
+"""fp32 eager vs ``policy.compile_networks()`` or bf16 autocast, interleaved in one process (a
+benchmark, not a test).
 
 On a shared machine whose speed drifts by more than 10 % from one minute to the next, two
 separate benchmark processes do not compare fairly. This script builds two copies of the same
-policy, compiles one, and alternates them run by run: training steps (forward, backward, fused
-AdamW, EMA — as ``bench_policies.py``) at one batch size, then DDIM-8 action chunks at batch 1.
-It prints medians, minima and maxima, and writes them to ``--out``. Example (what
-benchmarks/README.md quotes)::
+policy, turns one into the variant (``--against compile``: compiled; ``--against bf16``: run
+under bfloat16 autocast, as ``equibot train --mixed-precision bf16`` trains and as
+``predict_action_chunk`` runs under autocast) and alternates them run by run: training steps
+(forward, backward, fused AdamW, EMA — as ``bench_policies.py``) at one batch size, then DDIM-8
+action chunks at batch 1. It prints medians, minima and maxima, and writes them to ``--out``.
+Examples (what benchmarks/README.md quotes)::
 
     python benchmarks/ab_compile.py --threads 1 --pairs 8 --out benchmarks/results-ab-compile.md
+    python benchmarks/ab_compile.py --against bf16 --threads 1 --batch 8 --pairs 8 --out benchmarks/results-ab-bf16.md
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import os
 import statistics
@@ -38,6 +43,9 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=32, help="training batch size")
     ap.add_argument("--pairs", type=int, default=8, help="timed (eager, compiled) pairs per measurement")
     ap.add_argument("--warmup", type=int, default=2, help="untimed runs of each first (compilation happens here)")
+    ap.add_argument("--against", choices=["compile", "bf16"], default="compile",
+                    help="the variant: compile_networks(), or bf16 autocast (fast only on CPUs with avx512_bf16 or AMX)")
+    ap.add_argument("--note", default="", help="conditions to state with the table (e.g. what else the machine ran)")
     ap.add_argument("--out", help="also write the markdown table to this file")
     args = ap.parse_args()
 
@@ -55,7 +63,12 @@ def main() -> None:
     else:
         build = lambda **kw: DiffusionPolicy(DiffusionPolicyConfig.preset(args.config, **kw))  # noqa: E731
     eager = build(noise_scheduler="ddim", num_inference_steps=8)
-    compiled = copy.deepcopy(eager).compile_networks()
+    variant = args.against if args.against == "bf16" else "compiled"
+    other = copy.deepcopy(eager)
+    if args.against == "compile":
+        other.compile_networks()
+    autocast = {"eager": contextlib.nullcontext,
+                variant: (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if args.against == "bf16" else contextlib.nullcontext}
     cfg = eager.config
     g = torch.Generator().manual_seed(0)
     batch = {"pc": torch.randn(args.batch, cfg.obs_horizon, cfg.num_points, 3, generator=g),
@@ -64,49 +77,51 @@ def main() -> None:
     obs = {"pc": batch["pc"][:1], "state": batch["state"][:1]}
     noise = torch.randn(1, cfg.pred_horizon, cfg.action_layout.size, generator=g)
 
-    def trainer(policy):
+    def trainer(policy, name):
         opt, ema = _adamw(policy.parameters(), 1e-4, 1e-6), EMA(policy)
 
         def step():
-            policy.compute_loss(batch).backward()
+            with autocast[name]():
+                loss = policy.compute_loss(batch)
+            loss.backward()
             opt.step()
             ema.update(policy)
             opt.zero_grad(set_to_none=True)
 
         return step
 
-    def chunk(policy):
+    def chunk(policy, name):
         def run():
-            with torch.no_grad():
+            with torch.no_grad(), autocast[name]():
                 return policy.predict_action_chunk(obs, initial_noise=noise)
 
         return run
 
     rows = []
     for label, make in ((f"training step, batch {args.batch}", trainer), ("DDIM-8 chunk, batch 1", chunk)):
-        for p in (eager, compiled):
+        for p in (eager, other):
             p.train(make is trainer)
-        fns = {"eager": make(eager), "compiled": make(compiled)}
+        fns = {"eager": make(eager, "eager"), variant: make(other, variant)}
         for name, fn in fns.items():
             t0 = time.perf_counter()
             for _ in range(args.warmup):
                 fn()
             print(f"[ab] {label}: {name} warm-up {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
-        times = {"eager": [], "compiled": []}
+        times = {"eager": [], variant: []}
         for _ in range(args.pairs):
             for name, fn in fns.items():
                 t0 = time.perf_counter()
                 fn()
                 times[name].append(time.perf_counter() - t0)
-        ratio = statistics.median(c / e for e, c in zip(times["eager"], times["compiled"]))
-        rows.append((label, _fmt(times["eager"]), _fmt(times["compiled"]), f"{ratio:.2f}"))
+        ratio = statistics.median(c / e for e, c in zip(times["eager"], times[variant]))
+        rows.append((label, _fmt(times["eager"]), _fmt(times[variant]), f"{ratio:.2f}"))
 
     lines = [
         f"Conditions: {cpu_description()}, {os.cpu_count()} cores, torch {torch.__version__}, "
-        f"{args.threads} thread(s), fp32, {args.policy} `{args.config}` preset, random inputs, {args.pairs} interleaved "
-        f"pairs after {args.warmup} warm-up runs each, {date.today()}.",
+        f"{args.threads} thread(s), eager in fp32, {args.policy} `{args.config}` preset, random inputs, {args.pairs} interleaved "
+        f"pairs after {args.warmup} warm-up runs each, {date.today()}.{(' ' + args.note) if args.note else ''}",
         "",
-        "| measurement | eager: median (min–max) | compiled: median (min–max) | median of compiled / eager per pair |",
+        f"| measurement | eager: median (min–max) | {variant}: median (min–max) | median of {variant} / eager per pair |",
         "|---|---:|---:|---:|",
     ] + [f"| {a} | {b} | {c} | {d} |" for a, b, c, d in rows]
     publish_table("\n".join(lines), args.out, "ab_compile.py")

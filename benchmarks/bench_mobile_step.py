@@ -16,6 +16,10 @@ Times are medians (min–max) of ``--repeats`` runs after ``--warmup`` untimed r
 count does to the *score* is a separate question (``experiments/mobile/``); this only prices it::
 
     python benchmarks/bench_mobile_step.py --tasks close --points 256 512 1024 --out benchmarks/results-mobile-step.md
+
+``--bf16`` adds a row per point count with the step under bfloat16 autocast, as ``equibot train
+--mixed-precision bf16`` takes it (the encoder stays float32 inside it, so its row's encoder time
+is the float32 one).
 """
 
 from __future__ import annotations
@@ -69,8 +73,14 @@ def run_job(job: dict) -> dict:
     opt = _adamw(policy.parameters(), 1e-4, 1e-6)
     ema = EMA(policy)
 
+    import contextlib
+
+    # "bf16": the trainer's --mixed-precision bf16 (the forward under autocast, the backward following it)
+    autocast = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if job.get("bf16") else contextlib.nullcontext
+
     def step():
-        loss = policy.compute_loss(batch)
+        with autocast():
+            loss = policy.compute_loss(batch)
         loss.backward()
         opt.step()
         ema.update(policy)
@@ -82,7 +92,7 @@ def run_job(job: dict) -> dict:
         outputs = policy.encoder(clouds, policy.target_norm, policy.fixed_scale)
     cotangents = {k: torch.randn(v.shape, generator=g) for k, v in outputs.items() if v.is_floating_point()}
 
-    def encoder_step():
+    def encoder_step():  # float32 in every variant: compute_loss keeps the encoder out of autocast
         out = policy.encoder(clouds, policy.target_norm, policy.fixed_scale)
         live = [(out[k], c) for k, c in cotangents.items() if out[k].requires_grad]
         torch.autograd.backward([o for o, _ in live], [c for _, c in live])
@@ -106,6 +116,10 @@ def _cell(times: list[float]) -> str:
     return f"{statistics.median(times):.3f} s ({min(times):.3f}–{max(times):.3f})"
 
 
+def _variant(job: dict) -> str:
+    return "compiled" if job["compile"] else "bf16 autocast" if job.get("bf16") else "eager"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--tasks", nargs="+", default=["close"], choices=MOBILE_TASKS)
@@ -115,6 +129,9 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--compile", action="store_true", help="also measure the networks compiled (policy.compile_networks())")
+    ap.add_argument("--bf16", action="store_true",
+                    help="also measure the step with bf16 autocast (equibot train --mixed-precision bf16; fast only on "
+                         "CPUs with avx512_bf16 or AMX)")
     ap.add_argument("--note", default="", help="conditions to state under the table (e.g. what else the machine ran)")
     ap.add_argument("--out", help="also write the markdown table to this file")
     ap.add_argument("--job", help=argparse.SUPPRESS)
@@ -130,10 +147,11 @@ def main() -> None:
     rows = []
     for task in args.tasks:
         for points in args.points:
-            for compiled in ([False, True] if args.compile else [False]):
-                job = {"task": task, "points": points, "compile": compiled, "batch": args.batch,
+            variants = [(False, False)] + [(True, False)] * args.compile + [(False, True)] * args.bf16
+            for compiled, bf16 in variants:
+                job = {"task": task, "points": points, "compile": compiled, "bf16": bf16, "batch": args.batch,
                        "threads": args.threads, "repeats": args.repeats, "warmup": args.warmup}
-                print(f"[bench] {task} {points} points{' compiled' if compiled else ''} ...", file=sys.stderr, flush=True)
+                print(f"[bench] {task} {points} points {_variant(job)} ...", file=sys.stderr, flush=True)
                 rows.append((job, spawn_job(__file__, job)))
     lines = [
         f"Conditions: {cpu_description()}, {os.cpu_count()} cores, torch {torch.__version__}, {args.threads} thread(s), "
@@ -146,7 +164,7 @@ def main() -> None:
     for job, r in rows:
         share = statistics.median(r["encoder_s"]) / statistics.median(r["step_s"])
         floor = r["gflop"] / r["sgemm_gflops"]
-        lines.append(f"| {job['task']} | {job['points']} | {'compiled' if job['compile'] else 'eager'} | {r['params']:,} | "
+        lines.append(f"| {job['task']} | {job['points']} | {_variant(job)} | {r['params']:,} | "
                      f"{_cell(r['step_s'])} | {_cell(r['encoder_s'])} | {share:.0%} | {r['gflop']:.1f} | "
                      f"{floor:.3f} s ({r['sgemm_gflops']:.0f} GFLOP/s) |")
     publish_table("\n".join(lines), args.out, "bench_mobile_step.py")

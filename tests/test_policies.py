@@ -291,6 +291,29 @@ def test_bf16_autocast_training_step(config_cls, policy_cls):
     assert torch.isfinite(loss) and grads and all(torch.isfinite(g).all() for g in grads)
 
 
+def test_under_autocast_the_training_forward_keeps_the_encoder_in_float32():
+    # mixed precision reaches only the noise-prediction network (EquivAct: its heads); the encoder
+    # computes in training what it computes at inference, where it never runs under autocast
+    from equibot.tasks import METHODS, build_policy, get_task
+
+    task = get_task("pusht")
+    for method in ("equibot", "dp", "equivact"):
+        torch.manual_seed(0)
+        policy = build_policy(task, METHODS[method], **({"down_dims": (16, 32)} if method != "equivact" else {}))
+        batch = _batch(policy.config, b=2, n=policy.config.num_points)
+        outputs = []
+        policy.encoder.register_forward_hook(lambda m, args, out: outputs.append(out))
+        policy.compute_loss(batch)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            policy.compute_loss(batch)
+        plain, mixed = outputs
+        pairs = plain.items() if isinstance(plain, dict) else [("out", plain)]
+        for key, value in pairs:
+            other = mixed[key] if isinstance(mixed, dict) else mixed
+            if torch.is_tensor(value) and value.is_floating_point():
+                assert other.dtype == value.dtype and torch.equal(other, value), (method, key)
+
+
 # ------------------------------------------------------------------------- clip radius from data
 def test_clip_radius_from_data_reaches_the_sampler_and_survives_a_checkpoint(tmp_path, monkeypatch):
     import equibot.policies.base as base

@@ -118,6 +118,14 @@ def test_knn_matches_brute_force_and_is_chunk_independent():
     assert torch.equal(knn(pts, 8, max_chunk_bytes=1), idx)
 
 
+def test_knn_ranks_in_float32_under_autocast():
+    # in bfloat16 the ranking's ||p||² - 2 q·p keeps 8 bits and near neighbours swap
+    pts = torch.randn(2, 256, 3, generator=torch.Generator().manual_seed(0))
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        idx = knn(pts, 8)
+    assert torch.equal(idx, knn(pts, 8))
+
+
 def test_knn_needs_k_points():
     with pytest.raises(ValueError, match="at least k=8"):
         knn(torch.randn(1, 5, 3), 8)

@@ -17,7 +17,8 @@ def knn(points: torch.Tensor, k: int, max_chunk_bytes: int = 64 * 2**20) -> torc
     b, n, _ = points.shape
     if n < k:
         raise ValueError(f"point cloud has {n} points, but the kNN graph needs at least k={k}")
-    with torch.no_grad():
+    with torch.no_grad(), torch.autocast(points.device.type, enabled=False):
+        # Never under autocast: in bfloat16 the ranking below keeps 8 bits and near neighbours swap.
         # Per query q the ranking of ||q - p||² equals that of ||p||² - 2 q·p (||q||² is the same for
         # every p): one product of [q, 1] with [-2p, ||p||²] gives it, with no extra pass.
         ones = torch.ones_like(points[..., :1])

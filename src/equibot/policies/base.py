@@ -150,11 +150,16 @@ class DiffusionPolicyBase(nn.Module):
         generator: torch.Generator | None = None,
     ) -> torch.Tensor:
         """ε-prediction MSE on a batch (world units). ``noise`` [B, Hp, A] and ``timesteps`` [B]
-        may be given (the trainer draws them for the global batch so data-parallel runs match)."""
+        may be given (the trainer draws them for the global batch so data-parallel runs match).
+        Under autocast the encoder still runs in the policy's own precision (as in
+        :meth:`predict_action_chunk`); only the noise-prediction network follows autocast."""
         self._check_inputs(batch, need_action=True)
         batch = self._cast(batch)
-        ctx = self._encode(batch["pc"], batch["state"])
-        x0 = self.to_canonical(batch["action"], ctx)
+        with torch.autocast(batch["pc"].device.type, enabled=False):
+            # the encoder in full precision under autocast too, as at inference: mixed precision
+            # (TrainConfig.mixed_precision) reaches only the noise-prediction network
+            ctx = self._encode(batch["pc"], batch["state"])
+            x0 = self.to_canonical(batch["action"], ctx)
         if noise is None:
             noise = torch.randn(x0.shape, generator=generator, dtype=x0.dtype, device=x0.device)
         if timesteps is None:

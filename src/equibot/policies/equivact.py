@@ -384,11 +384,13 @@ class EquivActPolicy(_EquivActBase):
     def compute_loss(self, batch: dict[str, torch.Tensor], noise: torch.Tensor | None = None,
                      timesteps: torch.Tensor | None = None, generator: torch.Generator | None = None) -> torch.Tensor:
         """MSE between the predicted and the demonstrated action in the canonical frame. ``noise``,
-        ``timesteps`` and ``generator`` (the trainer's diffusion draws) are accepted and unused."""
+        ``timesteps`` and ``generator`` (the trainer's diffusion draws) are accepted and unused.
+        Under autocast the encoder runs in full precision; only the action heads follow it."""
         self._check_inputs(batch, need_action=True)
         batch = self._cast(batch)
-        ctx = self._encode(batch["pc"], batch["state"])
-        target = self.to_canonical(batch["action"], ctx)
+        with torch.autocast(batch["pc"].device.type, enabled=False):  # the encoder in full precision, as at inference
+            ctx = self._encode(batch["pc"], batch["state"])
+            target = self.to_canonical(batch["action"], ctx)
         return torch.mean((self._predict(ctx) - target) ** 2)
 
     @torch.no_grad()
