@@ -300,3 +300,30 @@ def test_evaluation_workers_start_after_the_parent_rendered(tmp_path):
     except subprocess.TimeoutExpired:
         pytest.fail("evaluation with 2 workers hung after the parent process had rendered (forked workers?)")
     assert proc.returncode == 0 and proc.stdout.strip().endswith("ok"), proc.stderr[-2000:]
+
+
+def test_skipping_the_camera_repeats_the_last_cloud_and_draws_nothing():
+    env = RobomimicEnv("can", num_points=64, scene="R")
+    try:
+        first, _ = env.reset(seed=3)
+        renders = []
+        real = env._render_pc
+        env._render_pc = lambda: (renders.append(1), real())[1]
+        rng_state = env.np_random.bit_generator.state
+        env.observe_clouds = False
+        up = np.array([0.0, 0.0, 0.0, 0.3, 0.0, 0.0, 0.0])
+        for _ in range(2):
+            obs = env.step(up)[0]
+            np.testing.assert_array_equal(obs["pc"], first["pc"])  # the reset's cloud, in the scene frame
+            expected = env.scene_transform.as_sim3().apply(ROBOMIMIC_STATE_LAYOUT, env._state()).astype(np.float32)
+            np.testing.assert_array_equal(obs["state"], expected)  # the state is current
+        assert not np.allclose(obs["state"], first["state"])
+        assert renders == [] and env.np_random.bit_generator.state == rng_state
+        env.observe_clouds = True
+        obs = env.step(up)[0]
+        assert renders == [1] and not np.array_equal(obs["pc"], first["pc"])
+        env.observe_clouds = False
+        env.reset(seed=3)  # a reset always renders, whatever the switch
+        assert renders == [1, 1]
+    finally:
+        env.close()

@@ -55,6 +55,12 @@ step (robosuite's default ``goal_update_mode``), so the achieved motion lags the
 0.2 m/s up for 10 steps raises the EEF ~2.3 cm, not 10 cm; 1 rad/s about z for 10 steps turns it
 ~6°, not 29°); the commanded velocity is the policy's interface, as in the paper's demonstrations.
 
+Skipping the camera: with ``env.observe_clouds = False`` a :meth:`step` does not render; its
+observation holds the last rendered ``pc`` again (the ``state`` is always current), draws nothing
+from the env's RNG and leaves ``info["occluded_objects"]`` at the last render's count. :meth:`reset`
+always renders. Evaluation (:func:`equibot.evaluation.rollout.evaluate`) turns it off for the steps
+whose cloud no policy window will contain, as for the mobile tasks.
+
 ``info``: ``success`` from robosuite's ``_check_success()``, ``score`` = 1.0 if success else 0.0.
 Episodes are truncated after ``horizon`` steps (default 400 for both tasks, robomimic's rollout
 horizon for Can and Square at 20 Hz); ``terminated`` is set on success.
@@ -266,6 +272,9 @@ class RobomimicEnv(gym.Env):
         self._has_reset = False
         self._last_seen: list = []
         self._occluded: list[int] = []
+        self._last_pc: np.ndarray | None = None
+        #: False: :meth:`step` skips the camera and repeats the last rendered cloud (module docstring).
+        self.observe_clouds = True
 
     # ------------------------------------------------------------------ model bookkeeping
     def _setup_model(self) -> None:
@@ -361,13 +370,18 @@ class RobomimicEnv(gym.Env):
         gripper = float(np.clip(0.5 * (open1 + open2), 0.0, 1.0))
         return np.concatenate([pos, rot[:, 0], rot[:, 2], [0.0, 0.0, -1.0], [gripper]])
 
-    def _obs(self) -> dict[str, np.ndarray]:
-        """The observation in the episode's scene frame (float32; see the module docstring)."""
-        pc, state = self._render_pc(), self._state()
+    def _obs(self, render: bool = True) -> dict[str, np.ndarray]:
+        """The observation in the episode's scene frame (float32; see the module docstring);
+        ``render=False`` repeats the last rendered cloud (no camera, no draw from the env's RNG)."""
+        state = self._state()
         if not self._transform.is_identity:
-            pc = self._g.apply_points(pc)
             state = self._g.apply(ROBOMIMIC_STATE_LAYOUT, state)
-        return {"pc": pc.astype(np.float32), "state": state.astype(np.float32)}
+        if render or self._last_pc is None:
+            pc = self._render_pc()
+            if not self._transform.is_identity:
+                pc = self._g.apply_points(pc)
+            self._last_pc = pc.astype(np.float32)
+        return {"pc": self._last_pc.copy(), "state": state.astype(np.float32)}
 
     @property
     def scene_transform(self) -> SceneTransform:
@@ -401,6 +415,7 @@ class RobomimicEnv(gym.Env):
             np.random.set_state(saved)
         self._setup_model()
         self._last_seen = [None] * self._num_groups
+        self._last_pc = None
         self._steps = 0
         self._has_reset = True
         return self._obs(), self._info()
@@ -432,7 +447,7 @@ class RobomimicEnv(gym.Env):
         rs_action = self.to_robosuite_action(a)
         self._suite_env.step(rs_action)
         self._steps += 1
-        obs = self._obs()
+        obs = self._obs(render=self.observe_clouds)
         info = self._info()
         terminated = info["success"]
         truncated = self._steps >= self.horizon
