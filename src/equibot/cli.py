@@ -857,8 +857,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="torch.compile the networks: faster steps on long runs (about 10-25 %% on CPU), after "
                         "minutes of compilation (needs a C++ compiler on CPU)")
     t.add_argument("--mixed-precision", choices=["no", "bf16"], default=None,
-                   help="bf16: the networks' products in bfloat16 under autocast (the encoder's fused point and "
-                        "edge layers and the loss stay float32); faster only on CPUs with native bfloat16 "
+                   help="bf16: the noise-prediction network's products in bfloat16 under autocast (the encoder, "
+                        "the weights and the optimiser stay float32); faster only on CPUs with native bfloat16 "
                         "(avx512_bf16 or AMX; elsewhere it is emulated and several times slower) and on GPUs. "
                         "Default no; with --resume, the run's. docs/training.md has the measured speed and "
                         "equivariance error")

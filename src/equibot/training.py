@@ -74,8 +74,8 @@ class TrainConfig:
             state is cheap to write and does not count as a checkpoint for evaluation.
         keep_checkpoints: how many EMA checkpoints to keep (the evaluation protocol uses the last 5).
         mixed_precision: "no" or "bf16": the loss's forward under ``torch.autocast`` in bfloat16 (the
-            backward follows it; weights, optimiser and EMA stay float32; the encoder's fused layers
-            opt out, see :mod:`equibot.nn.vn_fused`). Fast only where the hardware has bfloat16
+            backward follows it; weights, optimiser and EMA stay float32, and ``compute_loss`` keeps
+            the policy's encoder out of autocast, as inference does). Fast only where the hardware has bfloat16
             arithmetic (CPUs with avx512_bf16 or AMX, recent GPUs); ``docs/training.md`` has the
             measured speed and equivariance error.
         compile: compile the policy's networks with torch.compile before training (see
