@@ -26,7 +26,7 @@ def cpu_description() -> str:
                     break
     except OSError:
         pass
-    # avx512_bf16 / amx_tile: native bfloat16 arithmetic (elsewhere PyTorch emulates it, several times slower)
+    # avx512_bf16, amx_tile (AMX): native bfloat16 arithmetic (elsewhere PyTorch emulates it, several times slower)
     extensions = [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_tile") if f in flags]
     return f"{name} ({', '.join(extensions)})" if extensions else name
 
@@ -142,9 +142,10 @@ def check_training_forward(policy, reference, batch: dict, seed: int = 0, contex
     rbatch = {"pc": rot.apply_points(batch["pc"]), "state": rot.apply(cfg.state_layout, batch["state"]),
               "action": rot.apply(cfg.action_layout, batch["action"])}
 
-    def predict(p, data, eps):
-        ctx = p._encode(data["pc"], data["state"])
-        x0 = p.to_canonical(data["action"], ctx)
+    def predict(p, data, eps):  # compute_loss's forward, up to the loss
+        with torch.autocast(data["pc"].device.type, enabled=False):  # the encoder in full precision, as there
+            ctx = p._encode(data["pc"], data["state"])
+            x0 = p.to_canonical(data["action"], ctx)
         return p._predict_noise(add_noise(p.noise_scheduler, x0, eps.to(x0), t), t, ctx).float()
 
     rnoise = rot.apply(cfg.action_layout, noise)

@@ -41,7 +41,7 @@ def main() -> None:
     ap.add_argument("--policy", choices=["equibot", "dp"], default="equibot")
     ap.add_argument("--config", default="reference")
     ap.add_argument("--batch", type=int, default=32, help="training batch size")
-    ap.add_argument("--pairs", type=int, default=8, help="timed (eager, compiled) pairs per measurement")
+    ap.add_argument("--pairs", type=int, default=8, help="timed (eager, variant) pairs per measurement")
     ap.add_argument("--warmup", type=int, default=2, help="untimed runs of each first (compilation happens here)")
     ap.add_argument("--against", choices=["compile", "bf16"], default="compile",
                     help="the variant: compile_networks(), or bf16 autocast (fast only on CPUs with avx512_bf16 or AMX)")
