@@ -130,7 +130,6 @@ def check_training_forward(policy, reference, batch: dict, seed: int = 0, contex
     import torch
 
     from equibot import SIM3
-    from equibot.diffusion import add_noise
     from equibot.geometry import random_rotation
 
     cfg = policy.config
@@ -143,10 +142,7 @@ def check_training_forward(policy, reference, batch: dict, seed: int = 0, contex
               "action": rot.apply(cfg.action_layout, batch["action"])}
 
     def predict(p, data, eps):  # compute_loss's forward, up to the loss
-        with torch.autocast(data["pc"].device.type, enabled=False):  # the encoder in full precision, as there
-            ctx = p._encode(data["pc"], data["state"])
-            x0 = p.to_canonical(data["action"], ctx)
-        return p._predict_noise(add_noise(p.noise_scheduler, x0, eps.to(x0), t), t, ctx).float()
+        return p.training_prediction(data, eps, t)[0].float()
 
     rnoise = rot.apply(cfg.action_layout, noise)
     with torch.no_grad():

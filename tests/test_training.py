@@ -297,4 +297,8 @@ def test_bf16_on_a_cpu_without_bfloat16_arithmetic_warns(store, tmp_path, monkey
         with warnings.catch_warnings():
             warnings.simplefilter("error", UserWarning)
             Trainer(EquiBotPolicy(CFG), ds, tc, tmp_path / str(native), progress=False)
-    assert runtime.cpu_has_native_bf16() in (True, False, None)
+    monkeypatch.undo()
+    for flags, native in ((frozenset({"avx2", "avx512f"}), False), (frozenset({"avx512_bf16"}), True),
+                          (frozenset({"amx_bf16", "amx_tile"}), True), (None, None)):
+        monkeypatch.setattr(runtime, "cpu_flags", lambda flags=flags: flags)
+        assert runtime.cpu_has_native_bf16() is native

@@ -46,20 +46,26 @@ def retain_freed_memory() -> bool:
     return bool(mallopt(_M_MMAP_THRESHOLD, _MAX_MMAP_THRESHOLD)) and bool(mallopt(_M_TRIM_THRESHOLD, 2**31 - 1))
 
 
-def cpu_has_native_bf16() -> bool | None:
-    """Whether this CPU has bfloat16 arithmetic (``avx512_bf16`` or ``amx_bf16`` among its Linux
-    flags), without which PyTorch emulates bfloat16 several times slower than float32; None where
-    it cannot be told (no ``/proc/cpuinfo``)."""
+def cpu_flags() -> frozenset[str] | None:
+    """This CPU's feature flags (the ``flags`` line of Linux's ``/proc/cpuinfo``, e.g. ``avx2``);
+    None where there is no such file."""
     try:
         with open("/proc/cpuinfo") as f:
             for line in f:
                 key, _, value = line.partition(":")
                 if key.strip() == "flags":
-                    flags = set(value.split())
-                    return "avx512_bf16" in flags or "amx_bf16" in flags
+                    return frozenset(value.split())
     except OSError:
         pass
     return None
+
+
+def cpu_has_native_bf16() -> bool | None:
+    """Whether this CPU has bfloat16 arithmetic (``avx512_bf16`` or ``amx_bf16`` among its
+    :func:`cpu_flags`), without which PyTorch emulates bfloat16 several times slower than float32;
+    None where it cannot be told."""
+    flags = cpu_flags()
+    return None if flags is None else bool(flags & {"avx512_bf16", "amx_bf16"})
 
 
 def use_offscreen_rendering(backend: str = "egl") -> str:

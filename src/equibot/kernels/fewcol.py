@@ -232,14 +232,11 @@ def _compile(source: str = _SOURCE) -> ctypes.CDLL:
 
 
 def _cpu_has_avx2() -> bool:
+    from ..runtime import cpu_flags
+
     if platform.machine().lower() not in ("x86_64", "amd64"):
         return False
-    try:
-        with open("/proc/cpuinfo") as f:
-            flags = f.read()
-        return " avx2" in flags and " fma" in flags
-    except OSError:
-        return False
+    return {"avx2", "fma"} <= (cpu_flags() or frozenset())
 
 
 class FewcolUnavailableError(RuntimeError, ValueError):

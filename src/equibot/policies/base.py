@@ -150,7 +150,20 @@ class DiffusionPolicyBase(nn.Module):
         generator: torch.Generator | None = None,
     ) -> torch.Tensor:
         """ε-prediction MSE on a batch (world units). ``noise`` [B, Hp, A] and ``timesteps`` [B]
-        may be given (the trainer draws them for the global batch so data-parallel runs match).
+        may be given (the trainer draws them for the global batch so data-parallel runs match)."""
+        eps, noise = self.training_prediction(batch, noise, timesteps, generator)
+        return torch.mean((eps - noise) ** 2)
+
+    def training_prediction(
+        self,
+        batch: dict[str, torch.Tensor],
+        noise: torch.Tensor | None = None,
+        timesteps: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The forward of :meth:`compute_loss` up to its loss: ``(predicted noise, target noise)``,
+        both [B, Hp, A] in the canonical frame (arguments as there).
+
         Under autocast the encoder still runs in the policy's own precision (as in
         :meth:`predict_action_chunk`); only the noise-prediction network follows autocast."""
         self._check_inputs(batch, need_action=True)
@@ -166,8 +179,7 @@ class DiffusionPolicyBase(nn.Module):
             timesteps = torch.randint(0, self.config.num_train_timesteps, (x0.shape[0],), generator=generator, device=x0.device)
         noise = noise.to(x0)
         x_t = add_noise(self.noise_scheduler, x0, noise, timesteps)
-        eps = self._predict_noise(x_t, timesteps, ctx)
-        return torch.mean((eps - noise) ** 2)
+        return self._predict_noise(x_t, timesteps, ctx), noise
 
     def forward(self, batch: dict[str, torch.Tensor], noise: torch.Tensor | None = None,
                 timesteps: torch.Tensor | None = None) -> torch.Tensor:
