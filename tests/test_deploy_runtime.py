@@ -247,8 +247,10 @@ def test_equibot_deploy_with_a_local_policy(tiny_pusht_policy, tmp_path):
 @pytest.mark.slow
 def test_equibot_deploy_through_equibot_serve(tiny_pusht_policy, tmp_path):
     serve = subprocess.Popen([sys.executable, "-m", "equibot.cli", "serve", "--policy", str(tiny_pusht_policy), "--port", "0",
-                              "--duration", "120", "--threads", "1"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                              "--duration", "600", "--threads", "1"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                              env=dict(os.environ, OMP_NUM_THREADS="1"))
+    # The server's own lifetime outlasts the client's timeout (240 s), so a loaded machine cannot
+    # end it mid-test; the finally below stops it.
     try:
         line = serve.stdout.readline()
         address = re.search(r"on (tcp://127\.0\.0\.1:\d+)", line)
