@@ -2,7 +2,9 @@
 
 Reads ``experiments/mobile/<task>/results.json`` (written by ``experiments/run_ood.py``) for each
 task that has one, in the paper's order (Cloth Folding, Object Covering, Box Closing), or the
-file that ``--results TASK=PATH`` names (its ``results.md`` beside it)::
+file that ``--results TASK=PATH`` names (its ``results.md`` beside it). The figure shows the
+paper's three methods (EquiBot, DP, DP+Aug) unless ``--methods`` names others; the tables keep every
+method of each results file::
 
     python experiments/mobile/figure.py [--results close=experiments/mobile/close/comparison/results.json]
 """
@@ -17,6 +19,7 @@ from equibot.evaluation.report import write_task_grid_figure
 from equibot.io import atomic_write_text
 
 TASKS = {"fold": "Cloth Folding", "cover": "Object Covering", "close": "Box Closing"}
+FIG4_METHODS = ("equibot", "dp", "dp_aug")
 
 
 def main() -> None:
@@ -25,6 +28,8 @@ def main() -> None:
     ap.add_argument("--dir", type=Path, default=here, help="folder with one sub-folder per task")
     ap.add_argument("--results", action="append", default=[], metavar="TASK=PATH",
                     help="a task's results.json elsewhere than <dir>/<task>/ (its results.md beside it)")
+    ap.add_argument("--methods", nargs="+", default=list(FIG4_METHODS), metavar="METHOD",
+                    help="methods drawn in the figure (default: the paper's Fig. 4, equibot dp dp_aug)")
     args = ap.parse_args()
     paths = {t: args.dir / t / "results.json" for t in TASKS}
     for item in args.results:
@@ -37,7 +42,11 @@ def main() -> None:
     found = {t: json.loads(paths[t].read_text()) for t in TASKS if paths[t].exists()}
     if not found:
         raise SystemExit(f"no <task>/results.json under {args.dir}: run experiments/run_ood.py for fold, cover or close first")
-    write_task_grid_figure({f"{TASKS[t]} ({t})": r for t, r in found.items()}, args.dir / "results.png",
+    drawn = {f"{TASKS[t]} ({t})": {m: r[m] for m in args.methods if m in r} for t, r in found.items()}
+    empty = [t for t, r in drawn.items() if not r]
+    if empty:
+        raise SystemExit(f"--methods {' '.join(args.methods)}: none of them is in the results of {', '.join(empty)}")
+    write_task_grid_figure(drawn, args.dir / "results.png",
                            title="Mobile bimanual tasks: final reward per setup (mean ± std over episodes)")
     mds = {t: paths[t].with_name("results.md") for t in found}
     shown = ", ".join(str(md.relative_to(args.dir)) if md.is_relative_to(args.dir) else str(md) for md in mds.values())
