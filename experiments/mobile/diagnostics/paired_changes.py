@@ -8,6 +8,8 @@ several). The same numbers as ``analysis.py``'s ``paired_change_vs_original``, w
 
     python experiments/mobile/diagnostics/paired_changes.py experiments/mobile/close/comparison/records.jsonl \
         --out experiments/mobile/close/comparison/paired_changes.json
+    python experiments/mobile/diagnostics/paired_changes.py experiments/mobile/fold/comparison/records_s*.jsonl \
+        --out experiments/mobile/fold/comparison/paired_changes.json
 """
 
 from __future__ import annotations
@@ -44,10 +46,10 @@ def paired_changes(rows: list[dict]) -> dict[str, dict[str, dict]]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("records", type=Path)
+    ap.add_argument("records", type=Path, nargs="+", help="records files (JSON lines), read together")
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args()
-    out = paired_changes(read_records(args.records))
+    out = paired_changes([row for path in args.records for row in read_records(path)])
     for run, setups in out.items():
         print(run, ", ".join(f"{s} {v['mean']:+.3f} ± {v['sem']:.3f}" for s, v in setups.items()))
     atomic_write_text(args.out, json.dumps(out, indent=1) + "\n")
