@@ -101,6 +101,46 @@ def test_ddpm_with_per_step_noise_keeps_the_equivariance_of_dp3_with_equivarianc
     assert _transformed_prediction(policy, sim3) <= 1e-6
 
 
+def _backbone_and_cloud(n=256):
+    from equibot.nn.dp3_encoder import VecDP3Backbone
+
+    torch.manual_seed(0)
+    backbone = VecDP3Backbone((16, 32, 64), latent_dim=8, knn=8).double()
+    rng = np.random.default_rng(0)
+    x = torch.as_tensor(rng.normal(size=(2, n, 3)) * [0.4, 0.3, 0.1])
+    return backbone, x - x.mean(dim=1, keepdim=True)
+
+
+def test_dp3_with_equivariance_pools_by_the_clouds_shape_not_by_rounding():
+    """A point alone is one vector channel, and a per-point VN layer maps one vector to a multiple
+    of it, so a VN port of DP3's MLP fed the point alone makes every point's max-pool projection
+    the same number (its LayerNorm removes |x|) and picks a point by rounding. The backbone's kNN
+    edge input gives the pool distinct projections, so the latent does not depend on the points'
+    order (with tied projections it would: the arg-max takes the first)."""
+    backbone, x = _backbone_and_cloud()
+    latent, _ = backbone(x)
+    perm = torch.randperm(x.shape[1], generator=torch.Generator().manual_seed(1))
+    assert torch.allclose(backbone(x[:, perm])[0], latent, rtol=0, atol=1e-12)
+    features = {}
+    backbone.pool.register_forward_hook(lambda m, args, out: features.update(v=args[0]))
+    backbone(x)
+    v = features["v"]  # [B, C, 3, N]
+    projections = (v * backbone.pool.direction(v)[0]).sum(dim=2)  # [B, C, N]
+    top2 = projections.topk(2, dim=-1).values
+    assert (top2[..., 0] - top2[..., 1]).min() > 1e-6 * projections.abs().max()
+
+
+def test_dp3_with_equivariance_backbone_rotates_with_its_cloud(sim3):
+    from conftest import rotate_channels
+
+    backbone, x = _backbone_and_cloud()
+    R = torch.as_tensor(sim3.rotation)
+    assert rel_err(backbone(x @ R.T)[0], rotate_channels(backbone(x)[0], sim3.rotation)) <= 1e-10
+    # control: a reflection of one axis is not a rotation, and the cross products see it
+    flip = torch.diag(torch.tensor([1.0, 1.0, -1.0], dtype=x.dtype))
+    assert rel_err(backbone(x @ flip)[0], rotate_channels(backbone(x)[0], flip.numpy())) > 1e-3
+
+
 def test_no_scale_keeps_the_training_clouds_at_equibots_radius():
     """The ablation's one constant scale is the training clouds' mean radius / target_norm: on
     the training data its backbone sees what EquiBot's does, on average."""

@@ -14,9 +14,13 @@ Tensor layout: clouds are [B, N, 3] (points along dim 1, xyz last); plain featur
   :class:`equibot.nn.vn.VecActivation`) and a VN max-pool (:class:`VecMaxPool`), so
   ``backbone(x R^T) = backbone(x) R^T``. It is a backbone for
   :class:`equibot.nn.sim3_encoder.SIM3Encoder`, which adds the translation and scale
-  canonicalisation. Each point enters as one vector channel and no layer mixes points before the
-  pool, so every per-point feature is a multiple of its point's position; the pool's choice of
-  point per channel and the projection that mixes the chosen points carry the cloud's shape.
+  canonicalisation. Its first layer reads each point's kNN edge features (three vector channels
+  per edge: x̂_i × x_j, x_j − x_i, x_i, averaged over the k neighbours after the layer), the input
+  layer of the VN-PointNet of Deng et al. 2021 and of EquiBot's encoder, instead of the point
+  alone. A point alone is one vector channel, and every per-point VN layer maps one vector x to
+  a multiple of it, so a plain VN port of DP3's MLP computes per-point features that are fixed
+  multiples of x̂ (its LayerNorm removes |x|): every point's projection in the max-pool is the same
+  number, and which point the pool picks is decided by rounding.
   Exact up to ties in the pool's arg-max and floating-point rounding.
 """
 
@@ -28,7 +32,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .vn import NORM_EPS, VecActivation, VecLinear
+from .sim3_encoder import edge_features
+from .vn import NORM_EPS, VecActivation, VecLinear, VecLinNormAct, edge_lin_act_mean
 
 
 def _mlp_layers(in_dim: int, dims: Sequence[int]) -> nn.Sequential:
@@ -124,17 +129,25 @@ class VecMaxPool(nn.Module):
 class VecDP3Backbone(nn.Module):
     """SO(3)-equivariant DP3 point encoder: ``forward(x [B, N, 3]) -> (latent [B, c, 3], None)``.
 
-    Per width w of ``dims``: VecLinear -> :class:`VecLayerNorm` -> VN-ReLU (learned direction);
-    then :class:`VecMaxPool`; then ``final_projection`` = VecLinear(dims[-1] -> c) ->
-    :class:`VecLayerNorm`. Vector paths carry no bias. The output pair matches
-    :class:`equibot.nn.sim3_encoder.VecPointNet`'s (no per-point features).
+    ``x`` is a centred cloud (:class:`equibot.nn.sim3_encoder.SIM3Encoder` centres and scales it).
+    First width of ``dims``: ``edge_in`` = VecLinear(3 -> dims[0]) -> VN-ReLU on every edge of the
+    ``knn``-nearest-neighbour graph (:func:`equibot.nn.sim3_encoder.edge_features`), the mean over
+    the k neighbours, then :class:`VecLayerNorm`; each further width w: VecLinear -> VecLayerNorm ->
+    VN-ReLU (learned direction); then :class:`VecMaxPool`; then ``final_projection`` =
+    VecLinear(dims[-1] -> c) -> :class:`VecLayerNorm`. Vector paths carry no bias. The output pair
+    matches :class:`equibot.nn.sim3_encoder.VecPointNet`'s (no per-point features).
     """
 
-    def __init__(self, dims: Sequence[int] = (64, 128, 256), latent_dim: int = 32):
+    def __init__(self, dims: Sequence[int] = (64, 128, 256), latent_dim: int = 32, knn: int = 8):
         super().__init__()
+        if not dims:
+            raise ValueError("dims must name at least one layer width")
+        self.knn = knn
+        self.edge_in = VecLinNormAct(3, dims[0], F.relu)
+        self.edge_norm = VecLayerNorm(dims[0])
         layers: list[nn.Module] = []
-        c = 1
-        for d in dims:
+        c = dims[0]
+        for d in dims[1:]:
             layers += [VecLinear(c, d), VecLayerNorm(d), VecActivation(d, F.relu)]
             c = d
         self.mlp = nn.ModuleList(layers)
@@ -145,7 +158,8 @@ class VecDP3Backbone(nn.Module):
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, None]:
         if x.dim() != 3 or x.shape[-1] != 3:
             raise ValueError(f"expected a cloud of shape [B, N, 3], got {tuple(x.shape)}")
-        v = x.transpose(1, 2)[:, None]  # [B, 1, 3, N]
+        v = edge_lin_act_mean(edge_features(x, self.knn), self.edge_in).permute(0, 2, 3, 1)  # [B, dims[0], 3, N]
+        v = self.edge_norm(v)
         for layer in self.mlp:
             v = layer(v)[0] if isinstance(layer, VecLinear) else layer(v)
         return self.final_norm(self.final_linear(self.pool(v))[0]), None

@@ -160,7 +160,8 @@ class EquiBotConfig(PolicyConfig):
     """EquiBot: SIM(3) encoder + SO(3)-equivariant U-Net, and its ablations.
 
     Extra attributes:
-        encoder_latent_dim: c, channels of the equivariant latent; knn: neighbours in the edge layer.
+        encoder_latent_dim: c, channels of the equivariant latent; knn: neighbours in the edge layer
+            (of either encoder).
         action_scale_stat: how the action scale of the joint normalisation is measured ("max" or "mean").
         clip_sample_range_from_data: False: clip the predicted clean sample at ``clip_sample_range``;
             True: at ``clip_sample_range`` times the training data's largest canonical action norm
@@ -169,8 +170,8 @@ class EquiBotConfig(PolicyConfig):
             the mean scale clipping caps no demonstrated action. Stored with the normalisation.
         encoder: the point-cloud backbone inside the SIM(3) canonicalisation: ``"sim3"`` (the paper's
             VN-PointNet with a kNN edge layer, :class:`equibot.nn.sim3_encoder.VecPointNet`) or
-            ``"vn_dp3"`` (DP3's per-point MLP made SO(3)-equivariant,
-            :class:`equibot.nn.dp3_encoder.VecDP3Backbone`; "DP3 w/ Equivariance").
+            ``"vn_dp3"`` (DP3's per-point MLP made SO(3)-equivariant, its first layer on the kNN
+            edge features, :class:`equibot.nn.dp3_encoder.VecDP3Backbone`; "DP3 w/ Equivariance").
         dp3_point_dims: the per-point layer widths of ``"vn_dp3"`` (VN channels; DP3's 64, 128, 256).
         equivariance: which symmetries the policy builds in, a subset of ``("rot", "trans", "scale")``
             (all three: EquiBot). Removing one is an ablation; the canonical frame and network

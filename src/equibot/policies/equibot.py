@@ -126,7 +126,7 @@ class EquiBotPolicy(DiffusionPolicyBase):
         """The point backbone inside the canonicalisation (None: the SIM(3) encoder's VN-PointNet)."""
         c = config.encoder_latent_dim
         if "rot" in config.equivariance:
-            return None if config.encoder == "sim3" else VecDP3Backbone(config.dp3_point_dims, c)
+            return None if config.encoder == "sim3" else VecDP3Backbone(config.dp3_point_dims, c, config.knn)
         if config.encoder == "sim3":
             return PointNetEncoder(3, config.encoder_hidden_dim, 3 * c, config.encoder_layers)
         return DP3PointEncoder(3, config.dp3_point_dims, 3 * c)
