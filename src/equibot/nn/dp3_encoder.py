@@ -33,7 +33,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .sim3_encoder import edge_features
-from .vn import NORM_EPS, VecActivation, VecLinear, VecLinNormAct, edge_lin_act_mean
+from .vn import NORM_EPS, VecActivation, VecLinear, VecLinNormAct, _xyz_dot, edge_lin_act_mean
 
 
 def _mlp_layers(in_dim: int, dims: Sequence[int]) -> nn.Sequential:
@@ -93,8 +93,8 @@ class VecLayerNorm(nn.Module):
     """LayerNorm of vector features over channels, acting on their norms.
 
     ``v`` [B, C, 3, *rest] -> ``v_c · LN(|v|)_c / |v_c|`` where LN (with affine weights) normalises
-    the C norms of each point: rotations leave the norms, hence the gains, unchanged, so the layer
-    commutes with them. A zero vector stays zero.
+    the C norms of each point (norms below ``NORM_EPS`` read as ``NORM_EPS``): rotations leave the
+    norms, hence the gains, unchanged, so the layer commutes with them. A zero vector stays zero.
     """
 
     def __init__(self, channels: int):
@@ -102,9 +102,12 @@ class VecLayerNorm(nn.Module):
         self.norm = nn.LayerNorm(channels)
 
     def forward(self, v: torch.Tensor) -> torch.Tensor:
-        norms = v.norm(dim=2)  # [B, C, *rest]
-        gains = self.norm(norms.movedim(1, -1)).movedim(-1, 1) / norms.clamp_min(NORM_EPS)
-        return v * gains.unsqueeze(2)
+        # |v| as three slice products (_xyz_dot): a norm over the strided xyz axis is several times
+        # slower on CPU; norms below NORM_EPS read as NORM_EPS, which keeps the square root's
+        # gradient finite at a zero vector.
+        norms = _xyz_dot(v, v).clamp_min(NORM_EPS**2).sqrt()  # [B, C, 1, *rest]
+        gains = self.norm(norms.squeeze(2).movedim(1, -1)).movedim(-1, 1).unsqueeze(2) / norms
+        return v * gains
 
 
 class VecMaxPool(nn.Module):
@@ -122,7 +125,7 @@ class VecMaxPool(nn.Module):
 
     def forward(self, v: torch.Tensor) -> torch.Tensor:
         d = self.direction(v)[0]
-        idx = (v * d).sum(dim=2).argmax(dim=-1)  # [B, C]
+        idx = _xyz_dot(v, d).squeeze(2).argmax(dim=-1)  # [B, C]
         return v.gather(3, idx[:, :, None, None].expand(-1, -1, 3, 1)).squeeze(-1)
 
 
