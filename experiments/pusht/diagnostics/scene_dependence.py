@@ -38,8 +38,9 @@ from equibot.envs.pusht import PushTEnv
 #: quantity -> (the setups that vary it, the band edges for the pooled table)
 QUANTITIES = {
     "shift_px": (("R", "S", "P", "RSP"), (0.0, 100.0, 200.0, 400.0, 800.0, math.inf)),
-    "mean_scale": (("S", "RSP"), (1.0, 1.25, 1.5, 1.75, 2.0 + 1e-9)),
+    "mean_scale": (("S", "RSP"), (1.0, 1.25, 1.5, 1.75, 2.0)),
 }
+# Bands are [lo, hi), the last one [lo, hi] (a scale of exactly 2 belongs to it).
 
 
 def scene_properties(setup: str, seeds: list[int]) -> dict[int, dict[str, float]]:
@@ -101,8 +102,8 @@ def main() -> None:
                 pooled_values.append(values)
             scores, values = np.concatenate(pooled_scores), np.concatenate(pooled_values)
             bands = []
-            for lo, hi in zip(edges[:-1], edges[1:]):
-                k = (values >= lo) & (values < hi)
+            for i, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
+                k = (values >= lo) & ((values < hi) | ((values == hi) & (i == len(edges) - 2)))
                 bands.append({"range": [lo, hi if math.isfinite(hi) else None], "n": int(k.sum()),
                               "mean_score": float(scores[k].mean()) if k.any() else None})
             result[quantity] = {"setups": list(setups), "bands": bands, "per_setup": per_setup,
