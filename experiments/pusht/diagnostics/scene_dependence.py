@@ -81,7 +81,7 @@ def main() -> None:
     for method in args.methods:
 
         def episodes(setup: str) -> list[dict]:
-            eps = [r for r in records if r["cell"] == [method, setup] and r["train_seed"] == args.seed]
+            eps = [r for r in records if r["cell"] == [method, setup] and r.get("train_seed") == args.seed]
             if not eps:
                 raise SystemExit(f"no records for {method} (training seed {args.seed}) under {setup} in {path}")
             return eps
@@ -109,7 +109,9 @@ def main() -> None:
             result[quantity] = {"setups": list(setups), "bands": bands, "per_setup": per_setup,
                                 "corr_pooled": _corr(values, scores)}
         out["methods"][method] = result
-    Path(args.out).write_text(json.dumps(out, indent=2) + "\n")
+    tmp = Path(args.out).with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(out, indent=2) + "\n")
+    tmp.replace(args.out)  # atomic: an interrupted run leaves the previous file whole
     for method, result in out["methods"].items():
         print(f"{method}: original {result['original']['mean_score']:.3f} (n {result['original']['n']})")
         for quantity in QUANTITIES:
