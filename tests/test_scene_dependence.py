@@ -55,7 +55,7 @@ def _write_records(path: Path, score_of) -> None:
         props = scene_properties(setup, SEEDS)
         for seed in SEEDS:
             rows.append({"cell": ["m", setup], "run": "m_s0", "train_seed": 0, "seed": seed,
-                         "score": score_of(props[seed])})
+                         "score": score_of(props[seed]), "success": False})
     path.write_text("\n".join(json.dumps(r) for r in rows) + "\n")
 
 

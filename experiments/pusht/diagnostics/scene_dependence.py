@@ -34,6 +34,8 @@ from pathlib import Path
 import numpy as np
 
 from equibot.envs.pusht import PushTEnv
+from equibot.evaluation.records import read_records
+from equibot.io import atomic_write_text
 
 #: quantity -> (the setups that vary it, the band edges for the pooled table)
 QUANTITIES = {
@@ -68,9 +70,10 @@ def main() -> None:
     ap.add_argument("--out", default="experiments/pusht/diagnostics/scene_dependence.json")
     args = ap.parse_args()
     path = Path(args.records)
-    if not path.is_file():
-        raise SystemExit(f"{path} does not exist; `equibot report --save-records` writes per-episode records")
-    records = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    try:
+        records = read_records(path)
+    except (FileNotFoundError, ValueError) as e:
+        raise SystemExit(str(e)) from None
     out: dict = {
         "command": f"python experiments/pusht/diagnostics/scene_dependence.py --records {args.records} "
         f"--methods {' '.join(args.methods)} --seed {args.seed} --out {args.out}",
@@ -109,9 +112,7 @@ def main() -> None:
             result[quantity] = {"setups": list(setups), "bands": bands, "per_setup": per_setup,
                                 "corr_pooled": _corr(values, scores)}
         out["methods"][method] = result
-    tmp = Path(args.out).with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(out, indent=2) + "\n")
-    tmp.replace(args.out)  # atomic: an interrupted run leaves the previous file whole
+    atomic_write_text(Path(args.out), json.dumps(out, indent=2) + "\n")
     for method, result in out["methods"].items():
         print(f"{method}: original {result['original']['mean_score']:.3f} (n {result['original']['n']})")
         for quantity in QUANTITIES:
